@@ -121,20 +121,37 @@ impl<const L: usize> Law<L> {
         d3_hat: V<L>,
         ps: V<L>,
     ) -> V<L> {
-        // both heads are computed before φ is known, so their square roots and reciprocals
-        // overlap with the rest of the law instead of lengthening its critical path
+        let (phi_g, inv) = self.control_parts(r, x1, v, x3, d_hat, d3_hat, ps);
+        phi_g * inv
+    }
+
+    /// u = φ/g · 1/√head as its two factors: the plant multiplies by the first before the
+    /// second (a division) is ready, which takes the division off the loop's critical path.
+    #[inline(always)]
+    pub fn control_parts(
+        &self,
+        r: &Refs<L>,
+        x1: V<L>,
+        v: V<L>,
+        x3: V<L>,
+        d_hat: V<L>,
+        d3_hat: V<L>,
+        ps: V<L>,
+    ) -> (V<L>, V<L>) {
         let floor = self.eps * ps;
         if L > 1 {
             // lanes are throughput-bound: one root of the head that applies
             let phi = self.phi(r, x1, v, x3, d_hat, d3_hat);
-            // same rounding as the one-lane path below: φ·(1/g)·(1/√head)
             let inv = 1.0 / (ps - phi.sgn1() * x3).max(floor).sqrt();
-            return phi * self.inv_gain * inv;
+            return (phi * self.inv_gain, inv);
         }
-        let inv_pos = 1.0 / (ps - x3).max(floor).sqrt();
-        let inv_neg = 1.0 / (ps + x3).max(floor).sqrt();
+        // one run is latency-bound: both heads, in one two-lane root and division, start before
+        // φ is known
+        let heads = V([(ps - x3).0[0], (ps + x3).0[0]]).max(V::splat(floor.0[0]));
+        let inv = 1.0 / heads.sqrt();
         let phi = self.phi(r, x1, v, x3, d_hat, d3_hat);
-        phi * self.inv_gain * V::select_pos(phi.sgn1(), inv_pos, inv_neg)
+        let pick = V::select_pos(phi.sgn1(), V::splat(inv.0[0]), V::splat(inv.0[1]));
+        (phi * self.inv_gain, pick)
     }
 
     #[inline(always)]

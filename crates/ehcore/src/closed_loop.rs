@@ -52,6 +52,9 @@ pub struct Ctl<const L: usize> {
     pub v_hat: V<L>,
     pub d_hat: V<L>,
     pub d3_hat: V<L>,
+    /// u = phi_g · inv for backstepping (`Law::control_parts`); phi_g = u, inv = 1 otherwise.
+    pub phi_g: V<L>,
+    pub inv: V<L>,
 }
 
 /// Outputs of one right-hand-side evaluation, recorded at grid points.
@@ -85,6 +88,10 @@ enum At {
 struct Derived<const L: usize> {
     law: Law<L>,
     c4p: V<L>,
+    /// 4βe/Vt · Cd·w · kv of the plant: the flow term of ẋ3 per unit φ/g·√head.
+    c4_cdw_kv: V<L>,
+    /// > 0 where the spool follows u exactly (no lag, no limit), so ẋ3 can use the law's factors.
+    direct: V<L>,
     inv_mp: V<L>,
     cdw_p: V<L>,
     inv_rho_p: V<L>,
@@ -231,6 +238,15 @@ impl<const L: usize> Group<L> {
         let k = Derived {
             law: Law::new(&model, &gains),
             c4p: 4.0 * plant.beta_e / plant.vt,
+            c4_cdw_kv: 4.0 * plant.beta_e / plant.vt * (plant.cd * plant.w) * plant.kv,
+            direct: V(core::array::from_fn(|l| {
+                let (tau, um) = (plant.valve_tau.0[l], plant.u_max.0[l]);
+                if tau > 0.0 || um.is_finite() {
+                    -1.0
+                } else {
+                    1.0
+                }
+            })),
             inv_mp: 1.0 / plant.m,
             cdw_p: plant.cd * plant.w,
             inv_rho_p: 1.0 / plant.rho,
@@ -502,7 +518,8 @@ impl<const L: usize> Group<L> {
                 } else {
                     (zero, zero)
                 };
-                let u = k.law.control(r, y, v, x3, d_hat, d3_hat, ps_c);
+                let (phi_g, inv) = k.law.control_parts(r, y, v, x3, d_hat, d3_hat, ps_c);
+                let u = phi_g * inv;
                 if f.dob2 {
                     let xv_c = m.kv * u.sat(self.plant.u_max);
                     let ql = k.cdw_m * xv_c * ((ps_c - xv_c.sgn1() * x3) * k.inv_rho_m).ssqrt();
@@ -515,6 +532,8 @@ impl<const L: usize> Group<L> {
                     v_hat,
                     d_hat,
                     d3_hat,
+                    phi_g,
+                    inv,
                 }
             }
             ControllerKind::Pid => {
@@ -528,6 +547,8 @@ impl<const L: usize> Group<L> {
                     v_hat,
                     d_hat: zero,
                     d3_hat: zero,
+                    phi_g: u,
+                    inv: V::splat(1.0),
                 }
             }
             ControllerKind::None => {
@@ -537,6 +558,8 @@ impl<const L: usize> Group<L> {
                     v_hat,
                     d_hat: zero,
                     d3_hat: zero,
+                    phi_g: u,
+                    inv: V::splat(1.0),
                 }
             }
         }
@@ -606,21 +629,42 @@ impl<const L: usize> Group<L> {
             xv_cmd
         };
         let ps = ps_of(xv);
-        let ql = if pump || L > 1 {
-            k.cdw_p * xv * ((ps - xv.sgn1() * x3) * k.inv_rho_p).ssqrt()
-        } else {
-            // both flow directions' roots do not depend on u: off the critical path
-            let pos = ((ps - x3) * k.inv_rho_p).ssqrt();
-            let neg = ((ps + x3) * k.inv_rho_p).ssqrt();
-            // without spool lag sgn(xv) = sgn(u), known a few operations earlier
-            let dir = if f.lag { xv } else { ctl.u };
-            k.cdw_p * xv * V::select_pos(dir.sgn1(), pos, neg)
-        };
         let x2 = x[ix::X2];
         dx[ix::X1] = x2;
         dx[ix::X2] = (p.ap * x3 - p.k * x[ix::X1] - p.b * x2 - sig.d) * k.inv_mp;
-        // ql last: it ends the stage's longest chain of dependent operations
-        dx[ix::X3] = k.c4p * ((-p.ap * x2 - p.ctl * x3 - sig.qd) + ql);
+        let sgn_of = |dir: V<L>| dir.sgn1();
+        let roots = |dir: V<L>| {
+            if pump || L > 1 {
+                ((ps - sgn_of(dir) * x3) * k.inv_rho_p).ssqrt()
+            } else {
+                // one run: both directions' roots at once, before u is known
+                let r = (V([(ps - x3).0[0], (ps + x3).0[0]]) * k.inv_rho_p.0[0]).ssqrt();
+                V::select_pos(sgn_of(dir), V::splat(r.0[0]), V::splat(r.0[1]))
+            }
+        };
+        // the flow term c4·Cd·w·xv·√(head/ρ) (SPEC §1), multiplied in the order that
+        // leaves the law's division for last: it ends the loop's longest chain of dependent
+        // operations
+        let general = || {
+            // without spool lag sgn(xv) = sgn(u), known a few operations earlier
+            let dir = if f.lag || pump { xv } else { ctl.u };
+            (k.c4p * k.cdw_p) * xv * roots(dir)
+        };
+        let backstepping = matches!(
+            f.kind,
+            ControllerKind::BacksteppingDob | ControllerKind::Backstepping
+        );
+        let flow = if backstepping && held.is_none() && !pump {
+            let q = ((k.c4_cdw_kv * ctl.phi_g) * roots(ctl.phi_g)) * ctl.inv;
+            if f.lag || f.sat {
+                V::select_pos(k.direct, q, general())
+            } else {
+                q
+            }
+        } else {
+            general()
+        };
+        dx[ix::X3] = k.c4p * (-p.ap * x2 - p.ctl * x3 - sig.qd) + flow;
         let qs = if pump {
             let qs = k.cdw_p * xv.abs() * ((ps - xv.sgn1() * x3).max(zero) * k.inv_rho_p).sqrt();
             dx[ix::PS] = k.vs_ratio * (q_pump - self.pump.c2 * x[ix::PS] - qs);
@@ -794,7 +838,15 @@ impl<const L: usize> Group<L> {
         let z = [V::splat(0.0); NX];
         let (mut k1, mut k2, mut k3, mut k4, mut tmp) = (z, z, z, z, z);
         let h = dt;
-        let act = &self.active[..self.n_active];
+        // the paper's structure integrates exactly these: a constant list lets the compiler keep
+        // the state in registers
+        const FAST_ACT: [usize; 6] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P];
+        let act: &[usize] = if FAST {
+            debug_assert_eq!(&self.active[..self.n_active], &FAST_ACT);
+            &FAST_ACT
+        } else {
+            &self.active[..self.n_active]
+        };
         let skip_from = (sim.t_skip / dt - 1e-9).ceil().max(0.0) as usize;
         let mut exo = self.exo();
         let inv_ps = 1.0 / self.plant.ps;

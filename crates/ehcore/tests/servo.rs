@@ -108,3 +108,44 @@ fn batch_is_bit_identical_across_threads_and_keeps_failed_rows() {
     assert_eq!(a.invalid.len(), 1);
     assert!((0..n).filter(|&i| i != 5).all(|i| status(i) == 0.0));
 }
+
+/// Lanes with and without spool lag or an input limit share a group; each must still get the
+/// numbers of its own single run (the flow term takes a different form in each case).
+#[test]
+fn mixed_lag_and_limit_lanes_equal_single_runs() {
+    use ehcore::batch::{run_batch, Overrides, LANES};
+    use std::sync::atomic::{AtomicBool, AtomicUsize};
+    let mut c = ServoConfig::paper();
+    c.sim.t_end = 0.05;
+    c.sim.t_skip = 0.0;
+    let n = LANES + 3;
+    let tau = |i: usize| if i % 3 == 1 { 2e-4 } else { 0.0 };
+    let umax = |i: usize| if i % 4 == 2 { 3.0 } else { f64::INFINITY };
+    let ov = Overrides {
+        keys: vec!["plant.valve_tau".into(), "plant.u_max".into()],
+        values: (0..n).flat_map(|i| [tau(i), umax(i)]).collect(),
+        n,
+        first: 0,
+    };
+    let none = AtomicBool::new(false);
+    let b = run_batch(&c, &ov, true, &none, &AtomicUsize::new(0)).unwrap();
+    let nm = METRICS.len();
+    let per = b.traj.len() / n;
+    for i in [0, 1, 2, 5, 6, LANES + 1] {
+        let mut ci = c.clone();
+        ci.plant.valve_tau = tau(i);
+        ci.plant.u_max = umax(i);
+        let s = run_batch(&ci, &Overrides::none(1), true, &none, &AtomicUsize::new(0)).unwrap();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&s.metrics),
+            bits(&b.metrics[i * nm..(i + 1) * nm]),
+            "run {i}"
+        );
+        assert_eq!(
+            bits(&s.traj),
+            bits(&b.traj[i * per..(i + 1) * per]),
+            "run {i}"
+        );
+    }
+}
