@@ -124,7 +124,7 @@ fn simulate_circuit<'py>(
         rod.as_ref(),
     )?;
     cfg.validate().map_err(PyValueError::new_err)?;
-    let out = crate::run_detached(py, None, |cancel, _| simulate(&cfg, cancel))?;
+    let out = crate::run_detached(py, None, false, |cancel, _| simulate(&cfg, cancel))?;
     if out.status == STATUS_CANCELLED {
         return Err(PyKeyboardInterrupt::new_err("circuit run cancelled"));
     }
@@ -246,6 +246,7 @@ fn simulate_circuit_batch<'py>(
     let result = crate::run_detached(
         py,
         progress.as_ref().map(|p| p.clone_ref(py)),
+        false,
         |cancel, done| {
             pool.install(|| run_circuit_batch(&base, &keys, &vals, n, keep, cancel, done))
         },

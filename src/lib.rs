@@ -57,15 +57,24 @@ pub(crate) fn pool(threads: usize) -> PyResult<Arc<rayon::ThreadPool>> {
     Ok(p)
 }
 
+/// Work below this many (weighted) steps runs on the calling thread: it ends well within the
+/// second Ctrl-C is allowed, and a thread hand-off would cost more than a short run.
+pub(crate) const INLINE_STEPS: f64 = 2e6;
+
 /// Runs `work` on a scoped thread with the GIL released. The calling thread wakes every 40 ms to
 /// check for Ctrl-C (and report progress): a signal sets the cancel flag the work polls.
+/// `inline` (short work, no progress) runs it on the calling thread, still without the GIL.
 pub(crate) fn run_detached<T: Send>(
     py: Python<'_>,
     progress: Option<Py<PyAny>>,
+    inline: bool,
     work: impl FnOnce(&AtomicBool, &AtomicUsize) -> T + Send,
 ) -> PyResult<T> {
     let cancel = AtomicBool::new(false);
     let done = AtomicUsize::new(0);
+    if inline && progress.is_none() {
+        return Ok(py.detach(|| work(&cancel, &done)));
+    }
     let finished = AtomicBool::new(false);
     let mut err: Option<PyErr> = None;
     let out = py.detach(|| {
@@ -169,10 +178,23 @@ fn simulate_servo_batch<'py>(
         .max(1);
     let pool = pool(threads)?;
     let progress: Option<Py<PyAny>> = progress.map(|p| p.unbind());
+    let weight = if base.sim.method == Method::Implicit {
+        10.0
+    } else {
+        1.0
+    };
+    let inline = n == 1 && base.sim.n_steps() as f64 * weight <= INLINE_STEPS;
     let result = run_detached(
         py,
         progress.as_ref().map(|p| p.clone_ref(py)),
-        |cancel, done| pool.install(|| run_batch(&base, &ov, keep, cancel, done)),
+        inline,
+        |cancel, done| {
+            if inline {
+                run_batch(&base, &ov, keep, cancel, done)
+            } else {
+                pool.install(|| run_batch(&base, &ov, keep, cancel, done))
+            }
+        },
     )?;
     let out = match result {
         Ok(o) => o,

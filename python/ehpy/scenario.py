@@ -367,7 +367,10 @@ class Scenario:
         return d
 
     def to_toml(self) -> str:
-        return dumps_toml(self.resolved)
+        cached = self.__dict__.get("_toml")
+        if cached is None:
+            cached = self.__dict__["_toml"] = dumps_toml(self.resolved)
+        return cached
 
     def core_args(self) -> tuple[dict[str, float], dict[str, str], dict[str, tuple[list[float], list[float]]]]:
         """The flattened form the core takes (computed once: treat a Scenario as immutable)."""

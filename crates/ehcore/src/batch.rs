@@ -191,7 +191,10 @@ pub fn run_batch(
         }
         done.fetch_add(runs.iter().filter(|&&r| r < n).count(), Ordering::Relaxed);
     };
-    if keep {
+    if groups == 1 {
+        // one group: no task to hand to the pool (waking a worker costs more than a short run)
+        work(0, &mut metrics, &mut traj);
+    } else if keep {
         metrics
             .par_chunks_mut(lanes * nm)
             .zip(traj.par_chunks_mut(lanes * per_run_traj))
