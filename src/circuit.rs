@@ -8,7 +8,7 @@ use ehcore::circuit::{
 use ehcore::circuit_batch::run_circuit_batch;
 use ehcore::config::{Method, Sim};
 use ehcore::table::Table;
-use numpy::ndarray::{Array2, Array3};
+use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2};
 use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
@@ -190,8 +190,10 @@ fn circuit_guidance<'py>(
 /// (n × len(keys)) of the numeric keys `keys` (ehcore::circuit_batch: `pump.c2`, `pump.q_scale`,
 /// `valve.cd`, `cylinder[1].k`, `rod.m`, `sim.t_skip`, …) on `threads` threads, GIL released.
 /// Returns metrics (n × M), names (M metric names), invalid [(run, reason)] (status 3 rows),
-/// t and traj (n × len(CIRCUIT_SCALAR_SIGNALS) × T) when `keep`, else None. Raises ValueError
-/// for an unknown key or a shape mismatch and KeyboardInterrupt on Ctrl-C.
+/// and when `keep` (else None) t, traj (n × len(CIRCUIT_SCALAR_SIGNALS) × T), traj_cylinder
+/// (n × len(CIRCUIT_CYLINDER_SIGNALS) × T × cylinders) and traj_rod (n × len(CIRCUIT_ROD_SIGNALS)
+/// × T, None without a rod). Raises ValueError for an unknown key or a shape mismatch and
+/// KeyboardInterrupt on Ctrl-C.
 #[pyfunction]
 #[pyo3(signature = (*, t_end, dt, method, save_every, t_skip, c2, flow, cylinders, keys, values, rod=None, keep=false, threads=None, progress=None))]
 fn simulate_circuit_batch<'py>(
@@ -269,9 +271,21 @@ fn simulate_circuit_batch<'py>(
         let t = Array3::from_shape_vec((n, SCALAR_SIGNALS.len(), out.n_saved), out.traj)
             .expect("trajectory shape");
         d.set_item("traj", t.into_pyarray(py))?;
+        let shape = (n, CYLINDER_SIGNALS.len(), out.n_saved, base.cylinders.len());
+        let c =
+            Array4::from_shape_vec(shape, out.traj_cylinder).expect("cylinder trajectory shape");
+        d.set_item("traj_cylinder", c.into_pyarray(py))?;
+        if base.rod.is_some() {
+            let r = Array3::from_shape_vec((n, ROD_SIGNALS.len(), out.n_saved), out.traj_rod)
+                .expect("rod trajectory shape");
+            d.set_item("traj_rod", r.into_pyarray(py))?;
+        } else {
+            d.set_item("traj_rod", py.None())?;
+        }
     } else {
-        d.set_item("t", py.None())?;
-        d.set_item("traj", py.None())?;
+        for k in ["t", "traj", "traj_cylinder", "traj_rod"] {
+            d.set_item(k, py.None())?;
+        }
     }
     Ok(d)
 }

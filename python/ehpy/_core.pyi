@@ -78,7 +78,8 @@ def circuit_guidance(
     rod: dict[str, float] | None = None,
 ) -> dict[str, Any]: ...
 # a batch: numeric override keys (pump.c2, pump.q_scale, valve.cd, cylinder[1].k, rod.m, ...)
-# with values (n, len(keys)); metrics (n, M), names, invalid [(run, reason)], t and traj or None
+# with values (n, len(keys)); metrics (n, M), names, invalid [(run, reason)]; with keep t, traj,
+# traj_cylinder (n, S, T, cylinders) and traj_rod (or None), else all None
 def simulate_circuit_batch(
     *,
     t_end: float,

@@ -66,8 +66,11 @@ def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = Non
 def _check_fits_circuit(sc: Scenario, n: int, keep: bool) -> None:
     sim = sc.resolved["sim"]
     n_saved = round(sim["t_end"] / sim["dt"]) // sim["save_every"] + 1
-    m = 8 + 5 * len(sc.resolved["cylinder"]) + (5 if "rod" in sc.resolved else 0)
-    need = 8.0 * n * (m + (len(_core.CIRCUIT_SCALAR_SIGNALS) * n_saved if keep else 0))
+    ncyl, rod = len(sc.resolved["cylinder"]), "rod" in sc.resolved
+    m = 8 + 5 * ncyl + (5 if rod else 0)
+    signals = (len(_core.CIRCUIT_SCALAR_SIGNALS) + len(_core.CIRCUIT_CYLINDER_SIGNALS) * ncyl
+               + (len(_core.CIRCUIT_ROD_SIGNALS) if rod else 0))
+    need = 8.0 * n * (m + (signals * n_saved if keep else 0))
     avail = 0.8 * _available_bytes()
     if need > avail:
         raise ScenarioError(sc.source, "sim.save_every" if keep else "n", sc.get("sim.save_every") if keep else n,
@@ -85,8 +88,17 @@ def _circuit_batch(sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep:
                                            threads=threads, progress=cb)
     except ValueError as e:
         raise ScenarioError(sc.source, "", "", str(e)) from None
-    return BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], list(out["names"]),
-                       tuple(_core.CIRCUIT_SCALAR_SIGNALS))
+    b = BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], list(out["names"]),
+                    tuple(_core.CIRCUIT_SCALAR_SIGNALS))
+    if keep:
+        # per-cylinder signals (N, T, cylinders), like a single Result's (T, cylinders)
+        tc = out["traj_cylinder"]
+        for i, name in enumerate(_core.CIRCUIT_CYLINDER_SIGNALS):
+            b.trajectories[name] = tc[:, i]
+        if out["traj_rod"] is not None:
+            for i, name in enumerate(_core.CIRCUIT_ROD_SIGNALS):
+                b.trajectories[name] = out["traj_rod"][:, i, :]
+    return b
 
 
 class BatchResult:
@@ -142,7 +154,8 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
     ``rho`` / ``c1`` (for the cylinders that inherit them), ``cylinder[i].k`` / ``ac`` / ``v30`` /
     ``beta`` / ``p3_0`` / ``cd`` / ``rho`` / ``c1`` (i from 1), ``rod.m`` / ``inertia`` / ``length`` /
     ``g`` and ``sim.t_skip``; the metrics are the circuit's (:data:`ehpy.circuit.METRIC_DOC`) and the
-    kept trajectories ``q_pump`` and ``p1``. A run whose values are invalid (e.g. a negative
+    kept trajectories ``q_pump`` and ``p1`` (N, T), ``p2``, ``p3``, ``x``, ``v``, ``q``, ``area``
+    (N, T, cylinders) and with a rod ``z``, ``z_dot``, ``theta``, ``theta_dot`` (N, T). A run whose values are invalid (e.g. a negative
     ``cylinder[1].k``) has status 3 and its reason in ``invalid``; circuits have no noise, so
     ``first_index`` does not matter there. Results are bit-identical for any thread
     count; run i's noise comes from (noise.seed, first_index + i), so a batch split into chunks

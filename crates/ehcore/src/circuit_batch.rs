@@ -21,7 +21,8 @@
 //! computed on its own, so results are bit-identical for any thread count.
 
 use crate::circuit::{
-    metric_names, simulate, CircuitConfig, SCALAR_SIGNALS, STATUS_CANCELLED, STATUS_INVALID,
+    metric_names, simulate, CircuitConfig, CYLINDER_SIGNALS, ROD_SIGNALS, SCALAR_SIGNALS,
+    STATUS_CANCELLED, STATUS_INVALID,
 };
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -158,6 +159,10 @@ pub struct CircuitBatchOut {
     pub times: Vec<f64>,
     /// With `keep`: n × [`SCALAR_SIGNALS`] × n_saved, row-major; empty otherwise.
     pub traj: Vec<f64>,
+    /// With `keep`: n × [`CYLINDER_SIGNALS`] × n_saved × cylinders, row-major; empty otherwise.
+    pub traj_cylinder: Vec<f64>,
+    /// With `keep` and a rod: n × [`ROD_SIGNALS`] × n_saved, row-major; empty otherwise.
+    pub traj_rod: Vec<f64>,
     pub n_saved: usize,
     /// (run index, reason) of the runs refused with status 3.
     pub invalid: Vec<(usize, String)>,
@@ -194,24 +199,37 @@ pub fn run_circuit_batch(
     let names = metric_names(base.cylinders.len(), base.rod.is_some());
     let nm = names.len();
     let n_saved = base.sim.n_saved();
-    let per_traj = if keep {
-        SCALAR_SIGNALS.len() * n_saved
+    // per run: scalar, cylinder and rod signals, each in the layout of one run's output
+    let ncyl = base.cylinders.len();
+    let n_rod = if base.rod.is_some() {
+        ROD_SIGNALS.len()
     } else {
         0
     };
-    let runs: Vec<(Vec<f64>, Vec<f64>, Option<String>)> = (0..n)
+    let sizes = if keep {
+        [
+            SCALAR_SIGNALS.len() * n_saved,
+            CYLINDER_SIGNALS.len() * n_saved * ncyl,
+            n_rod * n_saved,
+        ]
+    } else {
+        [0; 3]
+    };
+    let blank = || sizes.map(|k| vec![f64::NAN; k]);
+    type Run = (Vec<f64>, [Vec<f64>; 3], Option<String>);
+    let runs: Vec<Run> = (0..n)
         .into_par_iter()
         .map(|r| {
             let invalid = |msg: String| {
                 let mut m = vec![f64::NAN; nm];
                 m[0] = STATUS_INVALID as f64;
                 m[1] = 0.0;
-                (m, vec![f64::NAN; per_traj], Some(msg))
+                (m, blank(), Some(msg))
             };
             if cancel.load(Ordering::Relaxed) {
                 let mut m = vec![f64::NAN; nm];
                 m[0] = STATUS_CANCELLED as f64;
-                return (m, vec![f64::NAN; per_traj], None);
+                return (m, blank(), None);
             }
             let mut cfg = base.clone();
             let row = &values[r * nk..(r + 1) * nk];
@@ -225,9 +243,9 @@ pub fn run_circuit_batch(
             done.fetch_add(1, Ordering::Relaxed);
             let m: Vec<f64> = out.metrics.iter().map(|(_, v)| *v).collect();
             let traj = if keep && out.status != STATUS_INVALID {
-                out.scalar.concat()
+                [out.scalar.concat(), out.cylinder.concat(), out.rod.concat()]
             } else {
-                vec![f64::NAN; per_traj]
+                blank()
             };
             let err = if out.status == STATUS_INVALID {
                 out.error
@@ -243,7 +261,9 @@ pub fn run_circuit_batch(
     let mut out = CircuitBatchOut {
         names,
         metrics: Vec::with_capacity(n * nm),
-        traj: Vec::with_capacity(n * per_traj),
+        traj: Vec::with_capacity(n * sizes[0]),
+        traj_cylinder: Vec::with_capacity(n * sizes[1]),
+        traj_rod: Vec::with_capacity(n * sizes[2]),
         n_saved: if keep { n_saved } else { 0 },
         times: if keep {
             let (dt, se) = (base.sim.dt, base.sim.save_every);
@@ -253,9 +273,11 @@ pub fn run_circuit_batch(
         },
         invalid: Vec::new(),
     };
-    for (r, (m, t, e)) in runs.into_iter().enumerate() {
+    for (r, (m, [ts, tc, tr], e)) in runs.into_iter().enumerate() {
         out.metrics.extend(m);
-        out.traj.extend(t);
+        out.traj.extend(ts);
+        out.traj_cylinder.extend(tc);
+        out.traj_rod.extend(tr);
         if let Some(e) = e {
             out.invalid.push((r, e));
         }
@@ -311,6 +333,11 @@ mod tests {
             assert_eq!(&b.metrics[r * nm..(r + 1) * nm], &m[..]);
             let t = &b.traj[r * 2 * b.n_saved..(r + 1) * 2 * b.n_saved];
             assert_eq!(t, &o.scalar.concat()[..]);
+            let w = CYLINDER_SIGNALS.len() * b.n_saved;
+            assert_eq!(
+                &b.traj_cylinder[r * w..(r + 1) * w],
+                &o.cylinder.concat()[..]
+            );
         }
     }
 
