@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -273,3 +274,112 @@ def batch_columns(resolved: Mapping[str, Any], overrides: Mapping[str, np.ndarra
             keys.append(pk)
             cols.append(np.broadcast_to(np.asarray(p3, dtype=np.float64), (n,)))
     return keys, cols
+
+
+# ----------------------------------------------------------------------------------------------
+# keys for Scenario.replace and studies (the batch's keys, addressed in a resolved scenario)
+
+_INDEXED = re.compile(r"cylinder\[(\d+)\]\.(\w+)")
+Q_SCALE = Num(1.0, ge=0)
+
+
+def _cylinder(resolved: Mapping[str, Any], key: str, value: Any, source: str) -> tuple[int, str] | None:
+    """(zero-based index, field) of an indexed key ``cylinder[i].field``; None for other keys."""
+    n = len(resolved["cylinder"])
+    m = _INDEXED.fullmatch(key)
+    if m is None:
+        if key != "cylinder" and key.split(".", 1)[0].startswith("cylinder"):  # "cylinder" = the whole list
+            raise ScenarioError(source, key, value, f"address one cylinder as cylinder[i].FIELD with i = 1..{n}")
+        return None
+    i = int(m.group(1))
+    if not 1 <= i <= n:
+        raise ScenarioError(source, key, value, f"no such cylinder: the scenario has {n} (cylinder[1] … cylinder[{n}])")
+    return i - 1, m.group(2)
+
+
+def set_key(raw: dict[str, Any], resolved: Mapping[str, Any], key: str, value: Any, source: str) -> None:
+    """Sets a dotted key in a circuit scenario's raw data, as a batch override of it would:
+    ``cylinder[i].f`` in the i-th [[cylinder]], ``pump.q_scale`` as a factor on the scenario's
+    flow table, anything else by its dotted path (checked when the scenario is rebuilt)."""
+    at = _cylinder(resolved, key, value, source)
+    if at is not None:
+        i, f = at
+        cyls = raw.setdefault("cylinder", [{} for _ in resolved["cylinder"]])
+        cyls[i][f] = value
+        return
+    if key == "pump.q_scale":
+        v = Q_SCALE.check(source, key, value)
+        flow = resolved["pump"]["flow"]
+        raw.setdefault("pump", {})["flow"] = {"t": list(flow["t"]), "q": [q * v for q in flow["q"]]}
+        return
+    parts = key.split(".")
+    d = raw
+    for p in parts[:-1]:
+        nxt = d.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ScenarioError(source, key, value, f"{p} is not a table")
+        d = nxt
+    d[parts[-1]] = value
+
+
+def key_spec(resolved: Mapping[str, Any], key: str) -> Num | None:
+    """The schema entry (allowed range) of a batch key."""
+    if key == "pump.q_scale":
+        return Q_SCALE
+    at = _cylinder(resolved, key, None, "")
+    if at is not None:
+        f = at[1]
+        spec = SCHEMA["cylinder"].get(f, SCHEMA["valve"].get(f))
+    else:
+        head, _, f = key.partition(".")
+        spec = SCHEMA.get(head, {}).get(f)
+    return spec if isinstance(spec, Num) else None
+
+
+def nominal(resolved: Mapping[str, Any], key: str) -> float:
+    """The value of a batch key in a resolved scenario (what a run without that override uses)."""
+    if key == "pump.q_scale":
+        return 1.0
+    at = _cylinder(resolved, key, None, "")
+    if at is None:
+        head, _, f = key.partition(".")
+        return float(resolved[head][f])
+    i, f = at
+    c = resolved["cylinder"][i]
+    if f in c:
+        return float(c[f])
+    if f == "p3_0":  # a rod's cylinder without its own: the holding pressure (see core_args)
+        rod = resolved["rod"]
+        return rod["g"] * rod["m"] / (2.0 * c["ac"])
+    return float(resolved["valve"][f])
+
+
+def metric_names(resolved: Mapping[str, Any]) -> list[str]:
+    """The metric names of a run, in the core's order (ehcore::circuit::metric_names)."""
+    names = ["status", "t_stop", "max_p1", "min_p1", "mean_p1", "final_p1", "max_loop_residual",
+             "max_newton_iterations"]
+    for i in range(1, len(resolved["cylinder"]) + 1):
+        names += [f"{f}_{i}" for f in ("max_p3", "final_p3", "max_x", "final_x", "max_abs_v")]
+    if "rod" in resolved:
+        names += ["max_z", "min_z", "final_z", "max_abs_theta", "final_theta"]
+    return names
+
+
+def signal_names(resolved: Mapping[str, Any]) -> list[str]:
+    """Signals of a run by one name each: ``q_pump``, ``p1``, per cylinder ``x_1``, ``p3_2``, …
+    (``SIGNAL_i`` is column i - 1 of the result's ``SIGNAL``), with a rod ``z`` etc."""
+    from . import _core
+    names = list(_core.CIRCUIT_SCALAR_SIGNALS)
+    for s in _core.CIRCUIT_CYLINDER_SIGNALS:
+        names += [f"{s}_{i}" for i in range(1, len(resolved["cylinder"]) + 1)]
+    if "rod" in resolved:
+        names += list(_core.CIRCUIT_ROD_SIGNALS)
+    return names
+
+
+def signal(trajectories: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    """One signal of :func:`signal_names` from a batch's trajectories: (N, T)."""
+    m = re.fullmatch(r"(\w+?)_(\d+)", name)
+    if m and m.group(1) in trajectories and trajectories[m.group(1)].ndim == 3:
+        return trajectories[m.group(1)][:, :, int(m.group(2)) - 1]
+    return trajectories[name]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import sys
 from collections.abc import Mapping
 from importlib import resources
@@ -339,13 +340,28 @@ class Scenario:
         return cls.builtin(arg)
 
     def replace(self, **changes: Any) -> Scenario:
-        """A copy with dotted keys changed, e.g. ``replace(**{"plant.m": 12.0})``."""
+        """A copy with dotted keys changed, e.g. ``replace(**{"plant.m": 12.0})``.
+
+        Takes the keys a batch takes: for a circuit also ``cylinder[i].k`` (i from 1) and
+        ``pump.q_scale`` (a factor on the flow table), for the servo ``plant.x0_1`` … ``x0_3``."""
         raw = copy.deepcopy(self.raw)
         if self.model != "circuit":
             # pin the controller's model to this scenario's nominal plant before perturbing it
             ctl = raw.setdefault("controller", {})
             ctl["model"] = dict(self.resolved["controller"]["model"])
         for key, value in changes.items():
+            if hasattr(value, "item") and callable(value.item):
+                value = value.item()  # numpy scalars
+            if self.model == "circuit":
+                from . import circuit
+                circuit.set_key(raw, self.resolved, key, value, self.source)
+                continue
+            x0 = re.fullmatch(r"plant\.x0_([123])", key)
+            if x0:
+                plant = raw.setdefault("plant", {})
+                plant["x0"] = list(plant.get("x0", self.resolved["plant"]["x0"]))
+                plant["x0"][int(x0.group(1)) - 1] = value
+                continue
             parts = key.split(".")
             d = raw
             for p in parts[:-1]:
@@ -353,8 +369,6 @@ class Scenario:
                 if not isinstance(nxt, dict):
                     raise ScenarioError(self.source, key, value, f"{p} is not a table")
                 d = nxt
-            if hasattr(value, "item") and callable(value.item):
-                value = value.item()  # numpy scalars
             d[parts[-1]] = value
         return Scenario(raw, self.source)
 
