@@ -39,6 +39,16 @@ the same for every controller.
 Keys that change the time grid (``sim.*``, ``controller.levant_order``) may vary only with
 ``keep = "metrics"``, and then there is no envelope plot. Integer keys vary by ``choice`` only.
 
+A circuit scenario (``model = "circuit"``, e.g. ``hydcyl4``) runs the same way with the keys of
+its batch (:func:`ehpy.circuit.batch_keys`: ``pump.c2``, ``pump.q_scale``, ``valve.cd``,
+``cylinder[2].k``, ``cylinder[4].beta``, ``rod.m``, ``sim.t_skip``, …; nominals from the
+resolved scenario, so ``cylinder[i].cd`` without its own value has the ``[valve]`` one);
+``[set]`` takes the same keys as :meth:`ehpy.Scenario.replace`. There is no controller (no
+``controllers`` key, and the ``controller`` column reads ``"circuit"``) and no noise. Signals
+(``[output] signals``) are ``p1``, ``q_pump`` and per cylinder ``x_1``, ``p3_2``, …; the envelope
+shows p1(t) and x_1(t) (with a rod z(t)), ``summary.md`` the circuit metrics without a paired
+comparison, ``ecdf.png`` and ``scatter.png`` max_p1 and max_x_1 (max_z).
+
 Output in DIR: ``metrics.parquet`` (one row per sample × controller, sample-major: ``sample``,
 ``controller``, each varied key, every metric of SPEC §8.3), ``summary.md`` (per controller
 p5/p50/p95 of every metric over the successful runs, failure counts by status, and each other
@@ -134,8 +144,11 @@ def _int(source: str, key: str, v: Any, lo: int, hi: int | None = None) -> int:
     return int(v)
 
 
-def _key_spec(key: str) -> Num | None:
+def _key_spec(key: str, sc: Scenario | None = None) -> Num | None:
     """The schema entry of a numeric scenario key (for its allowed range), if any."""
+    if sc is not None and sc.model == "circuit":
+        from . import circuit
+        return circuit.key_spec(sc.resolved, key)
     m = re.fullmatch(r"plant\.x0_([123])", key)
     if m:
         return Num(0.0)
@@ -148,6 +161,9 @@ def _key_spec(key: str) -> Num | None:
 
 
 def _nominal(sc: Scenario, key: str) -> float:
+    if sc.model == "circuit":
+        from . import circuit
+        return circuit.nominal(sc.resolved, key)
     m = re.fullmatch(r"plant\.x0_([123])", key)
     if m:
         return float(sc.get("plant.x0")[int(m.group(1)) - 1])
@@ -270,7 +286,7 @@ def _parse_dist(source: str, key: str, spec: Any, sc: Scenario) -> Dist:
         if k != "dist" and k not in allowed:
             raise ScenarioError(source, f"{where}.{k}", spec[k], f"unknown key for dist = \"{dist}\"; allowed: "
                                 + ", ".join(allowed))
-    kspec = _key_spec(key)
+    kspec = _key_spec(key, sc)
     try:
         nominal = _nominal(sc, key)
     except (KeyError, TypeError, ValueError):
@@ -404,6 +420,14 @@ def _deep_set(raw: dict[str, Any], key: str, value: Any) -> None:
     d[parts[-1]] = value
 
 
+def envelope_signals(sc: Scenario) -> list[str]:
+    """Signals of the envelope plot, always kept: e for the servo; p1 and the first cylinder's
+    x (the rod's z) for a circuit."""
+    if sc.model == "circuit":
+        return ["p1", "z" if "rod" in sc.resolved else "x_1"]
+    return ["e"]
+
+
 @dataclass
 class StudySpec:
     """A validated study: everything needed to run it, resolved."""
@@ -428,6 +452,22 @@ class StudySpec:
     _hash: str = ""
 
     @property
+    def circuit(self) -> bool:
+        return self.scenario.model == "circuit"
+
+    @property
+    def metric_names(self) -> list[str]:
+        """The metric columns, in the core's order."""
+        if self.circuit:
+            from . import circuit
+            return circuit.metric_names(self.scenario.resolved)
+        return list(SERVO_METRICS)
+
+    @property
+    def envelope_signals(self) -> list[str]:
+        return envelope_signals(self.scenario)
+
+    @property
     def keys(self) -> list[str]:
         return [d.key for d in self.vary]
 
@@ -437,10 +477,14 @@ class StudySpec:
 
     @property
     def grid_varied(self) -> bool:
+        if self.circuit:  # a circuit batch varies no grid key (sim.t_skip only selects samples)
+            return False
         return any(k.startswith(GRID_KEYS_PREFIX) or k == "controller.levant_order" for k in self.keys)
 
     @property
     def noisy(self) -> bool:
+        if self.circuit:
+            return False
         return self.scenario.get("noise.position_std") > 0 or "noise.position_std" in self.keys
 
     def run_texts(self, trajectories: bool) -> list[str]:
@@ -529,30 +573,37 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
                                 + ", ".join(builtin_names()))
         sc = Scenario.builtin(sarg)
         label = f"builtin:{sarg}"
-    if sc.model == "circuit":
-        raise ScenarioError(source, "scenario", sarg, "a study runs servo or pump-fed scenarios, not circuits")
+    circ = sc.model == "circuit"
     # fixed changes
     setv = raw.get("set", {})
     if not isinstance(setv, dict):
         raise ScenarioError(source, "set", setv, "must be a table of dotted scenario keys")
     fixed = _flatten(setv, "", lambda v: "t" in v)
     if fixed:
-        sraw = copy.deepcopy(sc.raw)
-        for k, v in fixed.items():
-            _deep_set(sraw, k, v)
-        sc = Scenario(sraw, f"{source} [set]")
+        if circ:  # replace() knows the indexed keys, cylinder[i].k
+            sc = Scenario(sc.raw, f"{source} [set]").replace(**fixed)
+        else:
+            sraw = copy.deepcopy(sc.raw)
+            for k, v in fixed.items():
+                _deep_set(sraw, k, v)
+            sc = Scenario(sraw, f"{source} [set]")
         label += " + [set] " + ", ".join(f"{k} = {v!r}" for k, v in fixed.items())
     n = _int(source, "n", raw.get("n", 100), 1)
     seed = _int(source, "seed", raw.get("seed", 0), 0, 2 ** 63)
     sampler = raw.get("sampler", "random")
     if sampler not in SAMPLERS:
         raise ScenarioError(source, "sampler", sampler, "must be one of " + ", ".join(f'"{s}"' for s in SAMPLERS))
-    ctl = raw.get("controllers", [sc.get("controller.kind")])
+    if circ and "controllers" in raw:
+        raise ScenarioError(source, "controllers", raw["controllers"], "a circuit scenario has no controller; "
+                            "remove controllers")
+    # a circuit study runs one "controller" named after the model, so that its table has the
+    # servo study's columns and every per-controller step (chunks, bands, plots) applies as is
+    ctl = raw.get("controllers", [sc.model if circ else sc.get("controller.kind")])
     if isinstance(ctl, str):
         ctl = [ctl]
     if not isinstance(ctl, list) or not ctl or not all(isinstance(c, str) for c in ctl):
         raise ScenarioError(source, "controllers", ctl, "must be a non-empty list of: " + ", ".join(CONTROLLERS))
-    for c in ctl:
+    for c in ([] if circ else ctl):
         if c not in CONTROLLERS:
             raise ScenarioError(source, "controllers", c, "must be one of " + ", ".join(f'"{x}"' for x in CONTROLLERS))
     if len(set(ctl)) != len(ctl):
@@ -571,13 +622,19 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
         raise ScenarioError(source, "output.keep", keep, 'must be "metrics" or "trajectories"')
     saved = round(sc.get("sim.t_end") / sc.get("sim.dt")) // int(sc.get("sim.save_every"))
     stride = _int(source, "output.stride", out.get("stride", max(1, math.ceil(saved / DEFAULT_POINTS))), 1)
-    sig = out.get("signals", list(DEFAULT_SIGNALS))
+    if circ:
+        from . import circuit
+        all_signals = circuit.signal_names(sc.resolved)
+    else:
+        all_signals = list(SERVO_SIGNALS)
+    first = envelope_signals(sc)
+    sig = out.get("signals", first if circ else list(DEFAULT_SIGNALS))
     if not isinstance(sig, list) or not all(isinstance(s, str) for s in sig):
-        raise ScenarioError(source, "output.signals", sig, "must be a list of: " + ", ".join(SERVO_SIGNALS))
+        raise ScenarioError(source, "output.signals", sig, "must be a list of: " + ", ".join(all_signals))
     for s in sig:
-        if s not in SERVO_SIGNALS:
-            raise ScenarioError(source, "output.signals", s, "no such signal; signals: " + ", ".join(SERVO_SIGNALS))
-    signals = ["e"] + [s for s in dict.fromkeys(sig) if s != "e"]
+        if s not in all_signals:
+            raise ScenarioError(source, "output.signals", s, "no such signal; signals: " + ", ".join(all_signals))
+    signals = first + [s for s in dict.fromkeys(sig) if s not in first]
     envelope = _int(source, "output.envelope", out.get("envelope", DEFAULT_ENVELOPE), 0)
     plots = out.get("plots", True)
     if not isinstance(plots, bool):
@@ -587,18 +644,25 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
     if not isinstance(vary_raw, dict):
         raise ScenarioError(source, "vary", vary_raw, "must be a table of dotted scenario keys")
     flat = _flatten(vary_raw, "", lambda v: "dist" in v)
-    numeric = set(_core.SERVO_NUMERIC_KEYS)
+    if circ:
+        from . import circuit
+        keys = circuit.batch_keys(sc.resolved)
+        numeric, listed = set(keys), keys
+    else:
+        numeric = set(_core.SERVO_NUMERIC_KEYS)
+        listed = sorted(numeric - {"noise.seed"})
     vary = []
     for key, spec in flat.items():
         if key not in numeric:
-            raise ScenarioError(source, f'vary."{key}"', spec, "not a numeric scenario key; numeric keys: "
-                                + ", ".join(sorted(numeric - {"noise.seed"})))
+            raise ScenarioError(source, f'vary."{key}"', spec, f"not a numeric {'circuit' if circ else 'scenario'} "
+                                "key; numeric keys: " + ", ".join(listed))
         if key == "noise.seed":
             raise ScenarioError(source, f'vary."{key}"', spec, "the study sets noise.seed per sample "
                                 "(from the study seed); vary another key")
         if key in fixed:
             raise ScenarioError(source, f'vary."{key}"', spec, "is also fixed in [set]; keep one")
-        if keep == "trajectories" and (key.startswith(GRID_KEYS_PREFIX) or key == "controller.levant_order"):
+        if keep == "trajectories" and not circ and (key.startswith(GRID_KEYS_PREFIX)
+                                                    or key == "controller.levant_order"):
             raise ScenarioError(source, f'vary."{key}"', spec, 'changes the time grid, so it can only vary '
                                 'with [output] keep = "metrics"')
         vary.append(_parse_dist(source, key, spec, sc))
@@ -606,7 +670,7 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
                       controllers=list(ctl), vary=vary, fixed=fixed, keep=keep, stride=stride, signals=signals,
                       envelope=envelope, plots=plots, chunk_size=chunk)
     for c in ctl:
-        spec_.scenarios[c] = sc.replace(**{"controller.kind": c})
+        spec_.scenarios[c] = sc if circ else sc.replace(**{"controller.kind": c})
     if n * max(1, len(vary)) * 8 * 4 > _available_bytes():
         raise ScenarioError(source, "n", n, "the samples alone would not fit in memory")
     if keep == "trajectories":
@@ -676,25 +740,32 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
     On a Dask worker ``threads=None`` means that worker's thread count."""
     if threads is None:
         threads = _worker_threads()
+    from . import circuit
     over: dict[str, np.ndarray] = {k: np.ascontiguousarray(values[:, j]) for j, k in enumerate(keys)}
-    over["noise.seed"] = np.asarray(seeds, dtype=np.float64)
     m = len(seeds)
-    metrics = np.empty((len(scenarios), m, len(SERVO_METRICS)))
+    metrics = np.empty((0,))
     traj: dict[str, np.ndarray] = {}
     t = None
     for c, text in enumerate(scenarios):
         sc = Scenario.loads(text, "<study chunk>")
+        circ = sc.model == "circuit"
+        if not circ:  # a circuit has no noise
+            over["noise.seed"] = np.asarray(seeds, dtype=np.float64)
+        names = circuit.metric_names(sc.resolved) if circ else SERVO_METRICS
+        if c == 0:
+            metrics = np.empty((len(scenarios), m, len(names)))
         cb: Callable[[int], None] | bool = False
         if progress is not None:
             cb = functools.partial(_offset_progress, progress, c * m)
         b = simulate_batch(sc, over, keep="trajectories" if trajectories else "metrics", threads=threads,
                            progress=cb, first_index=int(first))
-        for i, name in enumerate(SERVO_METRICS):
+        for i, name in enumerate(names):
             metrics[c, :, i] = b.metrics[name]
         if trajectories:
             t = b.t
             for s in signals:
-                traj.setdefault(s, np.empty((len(scenarios), m, len(t))))[c] = b.trajectories[s]
+                v = circuit.signal(b.trajectories, s) if circ else b.trajectories[s]
+                traj.setdefault(s, np.empty((len(scenarios), m, len(t))))[c] = v
     return {"first": first, "metrics": metrics, "t": t, "traj": traj}
 
 
@@ -765,7 +836,7 @@ def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.nd
     for j, k in enumerate(spec.keys):
         cols[k] = np.repeat(values[:, j], C)
     flat = metrics.transpose(1, 0, 2).reshape(m * C, -1)
-    for i, name in enumerate(SERVO_METRICS):
+    for i, name in enumerate(spec.metric_names):
         cols[name] = flat[:, i].astype(np.int64) if name == "status" else flat[:, i]
     df = pd.DataFrame(cols)
     df["controller"] = df["controller"].astype(str)
@@ -1069,55 +1140,66 @@ def _combine_traj(spec: StudySpec, chunks: Path, done: Sequence[tuple[int, int]]
 
 def _envelope(spec: StudySpec, values: np.ndarray, paths: StudyPaths, cl: Any, threads: int | None,
               progress: bool) -> dict[str, Any]:
-    """Percentile bands of e(t) per controller: from the kept trajectories, or (keep = "metrics")
-    from an extra trajectory batch of the first `envelope` samples (cached in envelope.npz)."""
+    """Percentile bands over time per controller of e(t) (servo) or of p1(t) and x_1(t) (circuit,
+    :func:`envelope_signals`): from the kept trajectories, or (keep = "metrics") from an extra
+    trajectory batch of the first `envelope` samples (cached in envelope.npz)."""
     qs = (5, 25, 50, 75, 95)
+    sigs = spec.envelope_signals
     if spec.keep == "trajectories":
         with np.load(paths.dir / "trajectories.npz") as z:
-            t, ctl, e = z["t"], z["controller"], z["e"]
+            t, ctl, ys = z["t"], z["controller"], {s: z[s] for s in sigs}
         import pandas as pd
         ok = pd.read_parquet(paths.metrics, columns=["status"])["status"].to_numpy() == 0
-        return _bands(spec, t, ctl, e, ok, qs, f"all {spec.n} samples")
+        return _bands(spec, t, ctl, ys, ok, qs, f"all {spec.n} samples")
+    what = "error envelope" if not spec.circuit else "envelope"
     if not spec.envelope:
-        return {"note": "no error envelope ([output] envelope = 0)"}
+        return {"note": f"no {what} ([output] envelope = 0)"}
     if spec.grid_varied:
-        return {"note": "no error envelope: the study varies a key that changes the time grid"}
+        return {"note": f"no {what}: the study varies a key that changes the time grid"}
     m = min(spec.envelope, spec.n)
     path = paths.dir / "envelope.npz"
     ident = hashlib.sha256((spec.hash() + f"/{m}/{spec.stride}").encode()).hexdigest()
     if path.is_file():
         with np.load(path) as z:
-            if str(z["id"]) == ident:
+            if str(z["id"]) == ident and all(s in z.files for s in sigs):
                 paths.envelope = path
-                return _bands(spec, z["t"], z["controller"], z["e"], z["status"] == 0, qs, f"the first {m} samples")
+                return _bands(spec, z["t"], z["controller"], {s: z[s] for s in sigs}, z["status"] == 0, qs,
+                              f"the first {m} samples")
     texts = spec.run_texts(True)
     seeds = noise_seeds(spec.seed, np.arange(m))
     bar = _Bar(progress, m * len(spec.controllers), 0, "envelope")
     try:
         if cl is None:
-            res = run_chunk(texts, spec.keys, values[:m], seeds, 0, True, ["e"], threads, bar.set)
+            res = run_chunk(texts, spec.keys, values[:m], seeds, 0, True, sigs, threads, bar.set)
         else:
-            res = cl.submit(run_chunk, texts, spec.keys, values[:m], seeds, 0, True, ["e"], threads,
+            res = cl.submit(run_chunk, texts, spec.keys, values[:m], seeds, 0, True, sigs, threads,
                             pure=False).result()
     finally:
         bar.close()
     C = len(spec.controllers)
-    e = res["traj"]["e"].transpose(1, 0, 2).reshape(m * C, -1)
+    ys = {s: res["traj"][s].transpose(1, 0, 2).reshape(m * C, -1) for s in sigs}
     ctl = np.tile(np.array(spec.controllers), m)
-    status = res["metrics"].transpose(1, 0, 2).reshape(m * C, -1)[:, SERVO_METRICS.index("status")]
-    _write_npz(path, {"id": np.str_(ident), "t": res["t"], "controller": ctl, "e": e, "status": status})
+    status = res["metrics"].transpose(1, 0, 2).reshape(m * C, -1)[:, spec.metric_names.index("status")]
+    _write_npz(path, {"id": np.str_(ident), "t": res["t"], "controller": ctl, "status": status, **ys})
     paths.envelope = path
-    return _bands(spec, res["t"], ctl, e, status == 0, qs, f"the first {m} samples (re-run with trajectories)")
+    return _bands(spec, res["t"], ctl, ys, status == 0, qs, f"the first {m} samples (re-run with trajectories)")
 
 
-def _bands(spec: StudySpec, t: np.ndarray, ctl: np.ndarray, e: np.ndarray, ok: np.ndarray, qs: Sequence[int],
-           what: str) -> dict[str, Any]:
-    bands = {}
-    for c in spec.controllers:
-        sel = (ctl == c) & ok
-        if sel.any():
-            bands[c] = np.percentile(e[sel], qs, axis=0)
-    return {"t": t, "q": tuple(qs), "bands": bands, "what": what, "note": f"error envelope (envelope.png) from {what}"}
+def _bands(spec: StudySpec, t: np.ndarray, ctl: np.ndarray, ys: Mapping[str, np.ndarray], ok: np.ndarray,
+           qs: Sequence[int], what: str) -> dict[str, Any]:
+    """``signals``: {signal: {controller: percentiles (len(qs), T)}}; ``bands``: those of the first
+    signal (e for the servo)."""
+    per: dict[str, dict[str, np.ndarray]] = {}
+    for s, y in ys.items():
+        per[s] = {}
+        for c in spec.controllers:
+            sel = (ctl == c) & ok
+            if sel.any():
+                per[s][c] = np.percentile(y[sel], qs, axis=0)
+    first = spec.envelope_signals[0]
+    note = (f"error envelope (envelope.png) from {what}" if not spec.circuit else
+            f"envelope of {', '.join(ys)} (envelope.png) from {what}")
+    return {"t": t, "q": tuple(qs), "bands": per[first], "signals": per, "what": what, "note": note}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1132,8 +1214,50 @@ def _g(x: float) -> str:
     return "—" if not np.isfinite(x) else f"{x:.4g}"
 
 
+CIRCUIT_STATUS_NAMES = {1: "non-finite", 2: "chamber volume 0", 3: "invalid", 4: "cancelled"}
+
+
+def _circuit_summary(df: Any, spec: StudySpec, envelope_note: str | None) -> str:
+    """summary.md of a circuit study: failures and p5/p50/p95 of every circuit metric."""
+    L: list[str] = [f"# Monte-Carlo study: {spec.name}", ""]
+    L.append(f"- study: `{spec.source}`")
+    L.append(f"- scenario: `{spec.scenario_label}` (circuit, {len(spec.scenario.resolved['cylinder'])} cylinders"
+             + (", rod" if "rod" in spec.scenario.resolved else "") + ")")
+    L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) = {spec.n_runs} runs")
+    if spec.vary:
+        L.append("- varied:")
+        for d in spec.vary:
+            L.append(f"  - `{d.key}`: {d.describe()}")
+    else:
+        L.append("- varied: nothing")
+    L.append(f"- metrics over t ≥ {spec.scenario.get('sim.t_skip'):g} s of {spec.scenario.get('sim.t_end'):g} s; "
+             "percentiles over the runs with status 0")
+    if envelope_note:
+        L.append(f"- {envelope_note}")
+    st = df["status"].to_numpy()
+    bad = int((st != 0).sum())
+    L += ["", "## Failures", "", "| runs | failed | rate | "
+          + " | ".join(f"status {k} ({v})" for k, v in CIRCUIT_STATUS_NAMES.items()) + " |",
+          "|---:|---:|---:|" + "---:|" * len(CIRCUIT_STATUS_NAMES),
+          f"| {len(st)} | {bad} | {100 * bad / max(1, len(st)):.1f} % | "
+          + " | ".join(str(int((st == k).sum())) for k in CIRCUIT_STATUS_NAMES) + " |"]
+    L += ["", "## Metrics", "", "| metric | p5 | p50 | p95 |", "|---|---:|---:|---:|"]
+    ok = df[df["status"] == 0]
+    for m in spec.metric_names:
+        if m in ("status", "t_stop"):
+            continue
+        v = ok[m].to_numpy(dtype=float)
+        v = v[np.isfinite(v)]
+        cells = [_g(x) for x in np.percentile(v, (5, 50, 95))] if len(v) else ["—"] * 3
+        L.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(L) + "\n"
+
+
 def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str:
-    """The text of summary.md: per controller percentiles and failure rate, paired comparisons."""
+    """The text of summary.md: per controller percentiles and failure rate, paired comparisons
+    (a circuit study: percentiles of the circuit metrics and the failure rate)."""
+    if spec.circuit:
+        return _circuit_summary(df, spec, envelope_note)
     L: list[str] = [f"# Monte-Carlo study: {spec.name}", ""]
     L.append(f"- study: `{spec.source}`")
     L.append(f"- scenario: `{spec.scenario_label}`")

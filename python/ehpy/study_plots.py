@@ -1,5 +1,8 @@
 """Monte-Carlo study plots (SPEC §9): error envelope, ECDFs, metric vs each sampled parameter.
 
+Circuit studies get the same three files for circuit quantities: bands of p1(t) and x_1(t) (the
+rod's z(t)), ECDFs and scatter plots of max_p1 and max_x_1 (max_z).
+
 Drawn on bare ``matplotlib.figure.Figure`` objects (Agg, no pyplot state), saved as PNG under
 a temporary name and renamed.
 """
@@ -35,6 +38,8 @@ def _colors(names: list[str]) -> dict[str, Any]:
 
 def plot_all(df: Any, spec: Any, envelope: Mapping[str, Any], outdir: Path) -> list[Path]:
     """Writes envelope.png (when bands exist), ecdf.png and scatter.png (when keys vary)."""
+    if spec.circuit:
+        return plot_all_circuit(df, spec, envelope, outdir)
     out = []
     if envelope.get("bands"):
         out.append(plot_envelope(spec, envelope, outdir / "envelope.png"))
@@ -126,4 +131,108 @@ def plot_scatter(df: Any, spec: Any, path: Path, metric: str = "rmse_e") -> Path
         ax.set_visible(False)
     axes[0].legend(loc="best", fontsize=8, markerscale=2)
     fig.suptitle(f"{spec.name}: {metric} against the sampled parameters", fontsize=10)
+    return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# circuit studies
+
+# display scale and unit by a signal's or metric's quantity (the name before "_i")
+_UNITS = {"p": (1e-6, "MPa"), "x": (1e3, "mm"), "z": (1e3, "mm"), "v": (1e3, "mm/s"), "q": (6e4, "L/min"),
+          "theta": (1e3, "mrad"), "area": (1e6, "mm²")}
+
+
+def _unit(name: str) -> tuple[float, str]:
+    """Scale and unit of a signal (p1, x_1, q_pump) or metric (max_p1, final_x_2, max_abs_v_1)."""
+    q = next((w for w in name.split("_") if w not in ("max", "min", "mean", "final", "abs") and not w.isdigit()),
+             name)
+    if q[0] == "p" and q[1:].isdigit():  # p1, p2, p3
+        q = "p"
+    return _UNITS.get(q, (1.0, ""))
+
+
+def circuit_metrics(spec: Any) -> list[str]:
+    """The two metrics the ECDF and scatter plots show: peak pump pressure and peak travel."""
+    return ["max_p1", "max_z" if "rod" in spec.scenario.resolved else "max_x_1"]
+
+
+def plot_all_circuit(df: Any, spec: Any, envelope: Mapping[str, Any], outdir: Path) -> list[Path]:
+    out = []
+    if envelope.get("signals"):
+        out.append(plot_envelope_circuit(spec, envelope, outdir / "envelope.png"))
+    out.append(plot_ecdf_circuit(df, spec, outdir / "ecdf.png"))
+    if spec.vary:
+        out.append(plot_scatter_circuit(df, spec, outdir / "scatter.png"))
+    return out
+
+
+def plot_envelope_circuit(spec: Any, envelope: Mapping[str, Any], path: Path) -> Path:
+    """Percentile bands (p5–p95, p25–p75, median) over time, one panel per envelope signal."""
+    t = np.asarray(envelope["t"])
+    sigs = [s for s, b in envelope["signals"].items() if b]
+    fig = _figure(8.0, 1.0 + 2.2 * len(sigs))
+    axes = np.atleast_1d(fig.subplots(len(sigs), 1, sharex=True, squeeze=False)[:, 0])
+    color = _colors(spec.controllers)[spec.controllers[0]]
+    for ax, s in zip(axes, sigs):
+        scale, unit = _unit(s)
+        p5, p25, p50, p75, p95 = (b * scale for b in envelope["signals"][s][spec.controllers[0]])
+        ax.fill_between(t, p5, p95, color=color, alpha=0.22, lw=0, label="p5–p95")
+        ax.fill_between(t, p25, p75, color=color, alpha=0.45, lw=0, label="p25–p75")
+        ax.plot(t, p50, color=color, lw=1.0, label="median")
+        ax.set_ylabel(f"{s} [{unit}]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"{spec.name}: {', '.join(sigs)}, percentile bands over {envelope.get('what', 'the runs')}",
+                 fontsize=10)
+    return _save(fig, path)
+
+
+def plot_ecdf_circuit(df: Any, spec: Any, path: Path) -> Path:
+    """Empirical CDFs of the peak pump pressure and the peak travel (successful runs)."""
+    metrics = circuit_metrics(spec)
+    fig = _figure(10.0, 4.0)
+    axes = fig.subplots(1, len(metrics))
+    failed = int((df["status"] != 0).sum())
+    for ax, m in zip(axes, metrics):
+        scale, unit = _unit(m)
+        v = df.loc[df["status"] == 0, m].to_numpy(dtype=float)
+        v = np.sort(v[np.isfinite(v)])
+        if len(v):
+            y = np.arange(1, len(v) + 1) / len(df)
+            ax.step(v * scale, y, where="post", label=f"{len(v)} ok" + (f", {failed} failed" if failed else ""))
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(f"{m} [{unit}]")
+        ax.set_ylabel("fraction of runs")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{spec.name}: ECDF over {spec.n} samples (failed runs never reach 1)", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_scatter_circuit(df: Any, spec: Any, path: Path) -> Path:
+    """Each of :func:`circuit_metrics` against each sampled parameter (a block of rows per metric)."""
+    from matplotlib.ticker import NullFormatter
+    metrics = circuit_metrics(spec)
+    d = len(spec.vary)
+    ncol = min(3, d)
+    per = -(-d // ncol)  # rows per metric
+    fig = _figure(3.8 * ncol, 3.0 * per * len(metrics))
+    axes = fig.subplots(per * len(metrics), ncol, squeeze=False)
+    ok = df[df["status"] == 0]
+    size = max(2.0, min(16.0, 4000.0 / max(1, spec.n)))
+    for r, m in enumerate(metrics):
+        scale, unit = _unit(m)
+        block = axes[r * per:(r + 1) * per].ravel()
+        for ax, dist in zip(block, spec.vary):
+            ax.scatter(ok[dist.key], ok[m] * scale, s=size, alpha=0.6, lw=0)
+            if dist.dist in ("loguniform", "lognormal"):
+                ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(NullFormatter())  # minor labels collide within a decade
+            ax.set_xlabel(dist.key)
+            ax.set_ylabel(f"{m} [{unit}]")
+            ax.grid(True, alpha=0.3)
+        for ax in block[d:]:
+            ax.set_visible(False)
+    fig.suptitle(f"{spec.name}: {', '.join(metrics)} against the sampled parameters", fontsize=10)
     return _save(fig, path)
