@@ -743,7 +743,7 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
     from . import circuit
     over: dict[str, np.ndarray] = {k: np.ascontiguousarray(values[:, j]) for j, k in enumerate(keys)}
     m = len(seeds)
-    metrics = np.empty((0,))
+    metrics: np.ndarray = np.empty((0, 0, 0))  # sized by the first scenario's metrics
     traj: dict[str, np.ndarray] = {}
     t = None
     for c, text in enumerate(scenarios):
