@@ -1,5 +1,6 @@
 """The command line: outputs, exit codes, and one clear line for every bad input (SPEC §8.4)."""
 
+import os
 import subprocess
 import sys
 
@@ -31,6 +32,11 @@ def test_simulate_writes_npz_csv_and_plot(tmp_path):
     assert p.returncode == 0, p.stderr
     data = np.genfromtxt(tmp_path / "r.csv", delimiter=",", names=True)
     np.testing.assert_array_equal(data["x1"], z["x1"])
+    # written through a temporary file, but with the mode a plain write would give
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("r.npz", "r.csv", "r.png"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o666 & ~mask, name
 
 
 def test_scenarios_list_and_show():

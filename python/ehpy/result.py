@@ -14,6 +14,16 @@ STATUS_TEXT = {0: "ok", 1: "non-finite state", 2: "pressure left the physical ra
                3: "invalid parameters", 4: "cancelled"}
 
 
+def _file_mode() -> int:
+    """The mode a plain open() would give a new file (mkstemp's is owner-only)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+_FILE_MODE = _file_mode()
+
+
 def atomic_write(path: str | os.PathLike[str], write: Any, suffix: str = "") -> None:
     """Writes through `write(tmp_path)` to a temporary name and renames it when complete."""
     path = Path(path)
@@ -22,6 +32,7 @@ def atomic_write(path: str | os.PathLike[str], write: Any, suffix: str = "") -> 
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
