@@ -1,4 +1,5 @@
-//! Times one `paper` run (metrics only), best of several: `cargo run --release --example one_run`.
+//! Times one `paper` run (metrics only), best of several: `cargo run --release --example one_run`
+//! (`-- REPS`; `-- REPS N` times a batch of N runs on one thread instead, per run-step).
 //! Also a small, stable target for callgrind (`-- 1` runs once).
 
 use ehcore::batch::{run_batch, Overrides};
@@ -11,21 +12,39 @@ fn main() {
         .nth(1)
         .and_then(|a| a.parse().ok())
         .unwrap_or(20);
+    let n: usize = std::env::args()
+        .nth(2)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(1);
     let mut cfg = ServoConfig::paper();
-    cfg.sim.t_end = 1.0;
-    let steps = cfg.sim.n_steps() as f64;
+    cfg.sim.t_end = if n > 1 { 0.1 } else { 1.0 };
+    cfg.sim.t_skip = 0.0;
+    let steps = (cfg.sim.n_steps() * n) as f64;
+    let ov = Overrides {
+        keys: vec!["plant.m".into()],
+        values: (0..n).map(|i| 10.0 + 0.01 * i as f64).collect(),
+        n,
+        first: 0,
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("a one-thread pool");
     let mut best = f64::INFINITY;
     let mut rmse = 0.0;
     for _ in 0..reps {
         let t0 = Instant::now();
-        let out = run_batch(
-            &cfg,
-            &Overrides::none(1),
-            false,
-            &AtomicBool::new(false),
-            &AtomicUsize::new(0),
-        )
-        .expect("paper runs");
+        let out = pool
+            .install(|| {
+                run_batch(
+                    &cfg,
+                    &ov,
+                    false,
+                    &AtomicBool::new(false),
+                    &AtomicUsize::new(0),
+                )
+            })
+            .expect("paper runs");
         best = best.min(t0.elapsed().as_secs_f64());
         rmse = out.metrics[0];
     }

@@ -66,9 +66,6 @@ pub struct Aux<const L: usize> {
     pub xv: V<L>,
     pub ps: V<L>,
     pub qs: V<L>,
-    /// ẋ3 = a3 + f3·w3 (w3 = 1 unless the flow term waits on the law's division): the stepper
-    /// forms x3 + c·ẋ3 as (x3 + c·a3) + (c·f3)·w3, so the division is the last thing it waits on.
-    pub x3_split: [V<L>; 3],
 }
 
 /// Exogenous signals at one stage time.
@@ -657,22 +654,17 @@ impl<const L: usize> Group<L> {
             f.kind,
             ControllerKind::BacksteppingDob | ControllerKind::Backstepping
         );
-        let one = V::splat(1.0);
-        let (f3, w3) = if backstepping && held.is_none() && !pump {
-            let q = (k.c4_cdw_kv * ctl.phi_g) * roots(ctl.phi_g);
+        let flow = if backstepping && held.is_none() && !pump {
+            let q = ((k.c4_cdw_kv * ctl.phi_g) * roots(ctl.phi_g)) * ctl.inv;
             if f.lag || f.sat {
-                (
-                    V::select_pos(k.direct, q, general()),
-                    V::select_pos(k.direct, ctl.inv, one),
-                )
+                V::select_pos(k.direct, q, general())
             } else {
-                (q, ctl.inv)
+                q
             }
         } else {
-            (general(), one)
+            general()
         };
-        let a3 = k.c4p * (-p.ap * x2 - p.ctl * x3 - sig.qd);
-        dx[ix::X3] = a3 + f3 * w3;
+        dx[ix::X3] = k.c4p * (-p.ap * x2 - p.ctl * x3 - sig.qd) + flow;
         let qs = if pump {
             let qs = k.cdw_p * xv.abs() * ((ps - xv.sgn1() * x3).max(zero) * k.inv_rho_p).sqrt();
             dx[ix::PS] = k.vs_ratio * (q_pump - self.pump.c2 * x[ix::PS] - qs);
@@ -687,7 +679,6 @@ impl<const L: usize> Group<L> {
             xv,
             ps,
             qs,
-            x3_split: [a3, f3, w3],
         }
     }
 
@@ -1060,41 +1051,33 @@ impl<const L: usize> Group<L> {
                 Method::Rk4 => {
                     let t1 = (i + 1) as f64 * dt;
                     let th = t + 0.5 * h;
-                    // x + c·k, with x3 from the split form of its derivative
-                    let stage = |tmp: &mut X<L>, c: f64, k: &X<L>, a: &Aux<L>| {
-                        for &j in act {
-                            tmp[j] = x[j] + c * k[j];
-                        }
-                        let [a3, f3, w3] = a.x3_split;
-                        tmp[ix::X3] = (x[ix::X3] + c * a3) + (c * f3) * w3;
-                    };
                     let sh = self.sig::<FAST>(&exo, th, At::Half, &x);
-                    stage(&mut tmp, 0.5 * h, &k1, &aux);
-                    let sh = if f.filtered {
-                        self.sig::<FAST>(&exo, th, At::Half, &tmp)
-                    } else {
-                        sh
-                    };
-                    let a2 = self.rhs::<FAST>(th, false, &tmp, &sh, noise, sampled, &mut k2);
-                    stage(&mut tmp, 0.5 * h, &k2, &a2);
-                    let sh = if f.filtered {
-                        self.sig::<FAST>(&exo, th, At::Half, &tmp)
-                    } else {
-                        sh
-                    };
-                    let a3 = self.rhs::<FAST>(th, false, &tmp, &sh, noise, sampled, &mut k3);
-                    stage(&mut tmp, h, &k3, &a3);
-                    let s1 = self.sig::<FAST>(&exo, t1, At::End, &tmp);
-                    let a4 = self.rhs::<FAST>(t1, true, &tmp, &s1, noise, sampled, &mut k4);
-                    let h6 = h / 6.0;
-                    let x3 = x[ix::X3];
                     for &j in act {
-                        x[j] = x[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+                        tmp[j] = x[j] + (0.5 * h) * k1[j];
                     }
-                    // x3 likewise: k4's division last
-                    let [a3, f3, w3] = a4.x3_split;
-                    let s3 = k1[ix::X3] + 2.0 * k2[ix::X3] + 2.0 * k3[ix::X3];
-                    x[ix::X3] = (x3 + h6 * (s3 + a3)) + (h6 * f3) * w3;
+                    let sh = if f.filtered {
+                        self.sig::<FAST>(&exo, th, At::Half, &tmp)
+                    } else {
+                        sh
+                    };
+                    self.rhs::<FAST>(th, false, &tmp, &sh, noise, sampled, &mut k2);
+                    for &j in act {
+                        tmp[j] = x[j] + (0.5 * h) * k2[j];
+                    }
+                    let sh = if f.filtered {
+                        self.sig::<FAST>(&exo, th, At::Half, &tmp)
+                    } else {
+                        sh
+                    };
+                    self.rhs::<FAST>(th, false, &tmp, &sh, noise, sampled, &mut k3);
+                    for &j in act {
+                        tmp[j] = x[j] + h * k3[j];
+                    }
+                    let s1 = self.sig::<FAST>(&exo, t1, At::End, &tmp);
+                    self.rhs::<FAST>(t1, true, &tmp, &s1, noise, sampled, &mut k4);
+                    for &j in act {
+                        x[j] = x[j] + (h / 6.0) * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+                    }
                 }
             }
         }
