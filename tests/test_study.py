@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 from ehpy import study as st
 from ehpy.errors import ScenarioError
+from study_helpers import merged, run
 
 SHORT = {"sim.t_end": 0.4, "sim.t_skip": 0.1}
 
@@ -24,17 +25,7 @@ def small(n=12, **over):
         },
         "output": {"envelope": 0, "plots": False},
     }
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(d.get(k), dict):
-            d[k] = {**d[k], **v}
-        else:
-            d[k] = v
-    return d
-
-
-def run(spec, tmp_path, name="out", **kw):
-    kw.setdefault("progress", False)
-    return st.run_study(spec, out=tmp_path / name, **kw)
+    return merged(d, over)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ import pytest
 from ehpy import cli
 from ehpy import study as st
 from ehpy.errors import ScenarioError
+from study_helpers import merged, run
 
 # hydcyl4 to just past the flow drop at 0.05 s: 6000 steps a run
 SHORT = {"sim.t_end": 0.06}
@@ -34,17 +35,7 @@ def circ(n=6, **over):
         },
         "output": {"envelope": 0, "plots": False},
     }
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(d.get(k), dict):
-            d[k] = {**d[k], **v}
-        else:
-            d[k] = v
-    return d
-
-
-def run(spec, tmp_path, name="out", **kw):
-    kw.setdefault("progress", False)
-    return st.run_study(spec, out=tmp_path / name, **kw)
+    return merged(d, over)
 
 
 def _same_metrics(row, metrics):

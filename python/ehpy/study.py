@@ -1217,6 +1217,12 @@ def _g(x: float) -> str:
 CIRCUIT_STATUS_NAMES = {1: "non-finite", 2: "chamber volume 0", 3: "invalid", 4: "cancelled"}
 
 
+def _varied_lines(spec: StudySpec, nothing: str) -> list[str]:
+    if not spec.vary:
+        return [f"- varied: {nothing}"]
+    return ["- varied:", *(f"  - `{d.key}`: {d.describe()}" for d in spec.vary)]
+
+
 def _circuit_summary(df: Any, spec: StudySpec, envelope_note: str | None) -> str:
     """summary.md of a circuit study: failures and p5/p50/p95 of every circuit metric."""
     L: list[str] = [f"# Monte-Carlo study: {spec.name}", ""]
@@ -1224,12 +1230,7 @@ def _circuit_summary(df: Any, spec: StudySpec, envelope_note: str | None) -> str
     L.append(f"- scenario: `{spec.scenario_label}` (circuit, {len(spec.scenario.resolved['cylinder'])} cylinders"
              + (", rod" if "rod" in spec.scenario.resolved else "") + ")")
     L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) = {spec.n_runs} runs")
-    if spec.vary:
-        L.append("- varied:")
-        for d in spec.vary:
-            L.append(f"  - `{d.key}`: {d.describe()}")
-    else:
-        L.append("- varied: nothing")
+    L += _varied_lines(spec, "nothing")
     L.append(f"- metrics over t ≥ {spec.scenario.get('sim.t_skip'):g} s of {spec.scenario.get('sim.t_end'):g} s; "
              "percentiles over the runs with status 0")
     if envelope_note:
@@ -1263,12 +1264,7 @@ def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str
     L.append(f"- scenario: `{spec.scenario_label}`")
     L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) × {len(spec.controllers)} controllers "
              f"({', '.join(spec.controllers)}) = {spec.n_runs} runs, paired (same parameters, same noise seed)")
-    if spec.vary:
-        L.append("- varied:")
-        for d in spec.vary:
-            L.append(f"  - `{d.key}`: {d.describe()}")
-    else:
-        L.append("- varied: nothing (noise seeds only)")
+    L += _varied_lines(spec, "nothing (noise seeds only)")
     t_skip = spec.scenario.get("sim.t_skip")
     L.append(f"- metrics over t ≥ {t_skip:g} s of {spec.scenario.get('sim.t_end'):g} s; percentiles over the "
              "runs with status 0")

@@ -39,13 +39,16 @@ def _colors(names: list[str]) -> dict[str, Any]:
 def plot_all(df: Any, spec: Any, envelope: Mapping[str, Any], outdir: Path) -> list[Path]:
     """Writes envelope.png (when bands exist), ecdf.png and scatter.png (when keys vary)."""
     if spec.circuit:
-        return plot_all_circuit(df, spec, envelope, outdir)
+        plots = (plot_envelope_circuit, plot_ecdf_circuit, plot_scatter_circuit, "signals")
+    else:
+        plots = (plot_envelope, plot_ecdf, plot_scatter, "bands")
+    envelope_plot, ecdf_plot, scatter_plot, bands = plots
     out = []
-    if envelope.get("bands"):
-        out.append(plot_envelope(spec, envelope, outdir / "envelope.png"))
-    out.append(plot_ecdf(df, spec, outdir / "ecdf.png"))
+    if envelope.get(bands):
+        out.append(envelope_plot(spec, envelope, outdir / "envelope.png"))
+    out.append(ecdf_plot(df, spec, outdir / "ecdf.png"))
     if spec.vary:
-        out.append(plot_scatter(df, spec, outdir / "scatter.png"))
+        out.append(scatter_plot(df, spec, outdir / "scatter.png"))
     return out
 
 
@@ -154,16 +157,6 @@ def _unit(name: str) -> tuple[float, str]:
 def circuit_metrics(spec: Any) -> list[str]:
     """The two metrics the ECDF and scatter plots show: peak pump pressure and peak travel."""
     return ["max_p1", "max_z" if "rod" in spec.scenario.resolved else "max_x_1"]
-
-
-def plot_all_circuit(df: Any, spec: Any, envelope: Mapping[str, Any], outdir: Path) -> list[Path]:
-    out = []
-    if envelope.get("signals"):
-        out.append(plot_envelope_circuit(spec, envelope, outdir / "envelope.png"))
-    out.append(plot_ecdf_circuit(df, spec, outdir / "ecdf.png"))
-    if spec.vary:
-        out.append(plot_scatter_circuit(df, spec, outdir / "scatter.png"))
-    return out
 
 
 def plot_envelope_circuit(spec: Any, envelope: Mapping[str, Any], path: Path) -> Path:

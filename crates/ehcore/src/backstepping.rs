@@ -109,26 +109,11 @@ impl<const L: usize> Law<L> {
             * self.inv_ap
     }
 
-    /// The control u; `ps` is the supply pressure the controller assumes.
+    /// The control u = φ/g · 1/√head as its two factors (`ps` is the supply pressure the
+    /// controller assumes): the plant multiplies by the first before the second (a division) is
+    /// ready, which takes the division off the loop's critical path.
     #[inline(always)]
     pub fn control(
-        &self,
-        r: &Refs<L>,
-        x1: V<L>,
-        v: V<L>,
-        x3: V<L>,
-        d_hat: V<L>,
-        d3_hat: V<L>,
-        ps: V<L>,
-    ) -> V<L> {
-        let (phi_g, inv) = self.control_parts(r, x1, v, x3, d_hat, d3_hat, ps);
-        phi_g * inv
-    }
-
-    /// u = φ/g · 1/√head as its two factors: the plant multiplies by the first before the
-    /// second (a division) is ready, which takes the division off the loop's critical path.
-    #[inline(always)]
-    pub fn control_parts(
         &self,
         r: &Refs<L>,
         x1: V<L>,
@@ -145,8 +130,7 @@ impl<const L: usize> Law<L> {
             let inv = 1.0 / (ps - phi.sgn1() * x3).max(floor).sqrt();
             return (phi * self.inv_gain, inv);
         }
-        // one run is latency-bound: both heads, in one two-lane root and division, start before
-        // φ is known
+        // one run is latency-bound: both heads' roots start before φ is known
         let heads = V([(ps - x3).0[0], (ps + x3).0[0]]).max(V::splat(floor.0[0]));
         let inv = 1.0 / heads.sqrt();
         let phi = self.phi(r, x1, v, x3, d_hat, d3_hat);

@@ -52,7 +52,7 @@ pub struct Ctl<const L: usize> {
     pub v_hat: V<L>,
     pub d_hat: V<L>,
     pub d3_hat: V<L>,
-    /// u = phi_g · inv for backstepping (`Law::control_parts`); phi_g = u, inv = 1 otherwise.
+    /// u = phi_g · inv for backstepping (`Law::control`); phi_g = u, inv = 1 otherwise.
     pub phi_g: V<L>,
     pub inv: V<L>,
 }
@@ -518,7 +518,7 @@ impl<const L: usize> Group<L> {
                 } else {
                     (zero, zero)
                 };
-                let (phi_g, inv) = k.law.control_parts(r, y, v, x3, d_hat, d3_hat, ps_c);
+                let (phi_g, inv) = k.law.control(r, y, v, x3, d_hat, d3_hat, ps_c);
                 let u = phi_g * inv;
                 if f.dob2 {
                     let xv_c = m.kv * u.sat(self.plant.u_max);
