@@ -27,6 +27,7 @@ SMOOTH = {"controller.velocity": "measured", "sim.t_end": 0.05, "sim.t_skip": 0.
 # βe ×10 and Vt /10 on plant and model: the oil column at ω_h ≈ 16400 rad/s (paper: 1640)
 STIFF = {"plant.beta_e": 1.8e10, "plant.vt": 6.2e-6, "controller.model.beta_e": 1.8e10,
          "controller.model.vt": 6.2e-6}
+STIFF_PLANT = {"plant.beta_e": 1.8e10, "plant.vt": 6.2e-6}  # the law keeps the paper's model
 
 
 def _sim(sc, **kw):
@@ -161,6 +162,13 @@ SERVO_TABLE = [
     ({"controller.velocity": "measured", "sim.dt": 1e-3}, False),  # the law cancels the oil column
     ({**STIFF, "sim.dt": 1e-5}, False),
     ({**STIFF, "sim.dt": 2e-4}, True),                     # RK4 limit 1.4e-4
+    # a stiffer plant than the law's model, sampled: the held plant's pressure pole (~2e5 1/s)
+    # makes the sampled-data loop diverge above ~1e-5 s, far below every Euler limit
+    ({**STIFF_PLANT, "sim.control_period": 1e-5}, False),  # the period the guidance suggests
+    ({**STIFF_PLANT, "sim.control_period": 2e-5}, True),   # spectral radius 1.5
+    ({**STIFF_PLANT, "sim.control_period": 2e-4}, True),
+    ({**STIFF_PLANT, "sim.control_period": 5e-4}, True),   # radius 0.99: an island, refused
+    ({**STIFF_PLANT, "controller.velocity": "measured", "sim.control_period": 5e-4}, True),
 ]
 
 

@@ -100,6 +100,10 @@ class Guidance:
                                  f"unstable at any dt for the undamped {mode.describe()}; use method = "
                                  f"\"rk4\" or \"implicit\", {force}")
         for w in self.warnings:
+            # the sampled-data loop: "control_period = T: the sampled loop (...) diverges ...; use ..."
+            if w.startswith("control_period") and ": the sampled loop" in w:
+                rest = w.split(": ", 1)[1]
+                return ScenarioError(self.source, "sim.control_period", self.control_period, f"{rest}, {force}")
             # the sampled observers / law: "control_period = T exceeds the Euler limit ...; use ..."
             if w.startswith("control_period") and " exceeds " in w:
                 rest = w.split(" exceeds ", 1)[1]

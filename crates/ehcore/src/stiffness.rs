@@ -577,46 +577,7 @@ pub fn pressure_mode_name(v: &[f64], single: &str, cylinder: &str) -> String {
 /// mix entries from 1e-5 to 1e15, and without balancing the eigenvalues of the slower modes
 /// are lost to rounding.
 pub fn balanced_eigenvalues(a: &DMatrix<f64>) -> Vec<Complex<f64>> {
-    let n = a.nrows();
-    let mut b = a.clone();
-    for _ in 0..100 {
-        let mut done = true;
-        for i in 0..n {
-            let (mut c, mut r) = (0.0f64, 0.0f64);
-            for j in 0..n {
-                if j != i {
-                    c += b[(j, i)].abs();
-                    r += b[(i, j)].abs();
-                }
-            }
-            if c == 0.0 || r == 0.0 {
-                continue;
-            }
-            let s0 = c + r;
-            let mut f = 1.0;
-            while c < r / 2.0 {
-                c *= 2.0;
-                r /= 2.0;
-                f *= 2.0;
-            }
-            while c >= 2.0 * r {
-                c /= 2.0;
-                r *= 2.0;
-                f /= 2.0;
-            }
-            if (c + r) < 0.95 * s0 {
-                done = false;
-                for j in 0..n {
-                    b[(i, j)] /= f;
-                    b[(j, i)] *= f;
-                }
-            }
-        }
-        if done {
-            break;
-        }
-    }
-    b.complex_eigenvalues().iter().copied().collect()
+    balance(a).0.complex_eigenvalues().iter().copied().collect()
 }
 
 /// Fastest modes of the servo as the integrator sees it (see the module notes): the
@@ -759,14 +720,192 @@ pub fn servo_modes(plant: &Plant, model: &Model, g: &Gains, o: &ServoOptions) ->
     modes
 }
 
-/// Modes and verdict for a servo run as configured.
+/// Modes and verdict for a servo run as configured; a sampled law is also checked as the
+/// sampled-data loop it is ([`sampled_loop_radius`]).
 pub fn servo_guidance(c: &ServoConfig) -> Guidance {
     let o = ServoOptions::from_config(c);
-    assess(
+    let mut g = assess(
         servo_modes(&c.plant, &c.model, &c.gains, &o),
         c.sim.method,
         c.sim.dt,
+    );
+    let t = o.control_period;
+    if let Some(rho) = sampled_loop_radius(&c.plant, &c.model, &c.gains, &o, t) {
+        let safe = largest_stable_period(&c.plant, &c.model, &c.gains, &o, t);
+        // stable at t but not at some shorter period: an island between resonances of the
+        // held plant, which the nonlinear loop does not keep
+        let island = rho < 1.0 && safe.is_none_or(|s| s < t / STEP);
+        if rho >= 1.0 || island {
+            let fix = safe.map_or_else(
+                || format!("no period down to {:.1e} is stable", t * SCAN_FROM),
+                |s| format!("use control_period <= {s:.1e}"),
+            );
+            let what = if island {
+                format!(
+                    "is stable at this period ({rho:.3}) only in a window: shorter periods diverge"
+                )
+            } else {
+                format!("diverges (spectral radius {rho:.3} > 1)")
+            };
+            g.warnings.insert(
+                0,
+                format!(
+                    "control_period = {t:.1e}: the sampled loop (the plant over one period with u held, the law and observers updated once a period) {what}; {fix}"
+                ),
+            );
+            g.verdict = Verdict::Unstable;
+            g.message = g.warnings.join("; ");
+        }
+    }
+    g
+}
+
+/// Diagonal balancing (Parlett–Reinsch, powers of 2): returns D⁻¹·A·D and the diagonal of D.
+fn balance(a: &DMatrix<f64>) -> (DMatrix<f64>, Vec<f64>) {
+    let n = a.nrows();
+    let mut b = a.clone();
+    let mut d = vec![1.0; n];
+    for _ in 0..100 {
+        let mut done = true;
+        for i in 0..n {
+            let (mut c, mut r) = (0.0f64, 0.0f64);
+            for j in 0..n {
+                if j != i {
+                    c += b[(j, i)].abs();
+                    r += b[(i, j)].abs();
+                }
+            }
+            if c == 0.0 || r == 0.0 {
+                continue;
+            }
+            let s0 = c + r;
+            let mut f = 1.0;
+            while c < r / 2.0 {
+                c *= 2.0;
+                r /= 2.0;
+                f *= 2.0;
+            }
+            while c >= 2.0 * r {
+                c /= 2.0;
+                r *= 2.0;
+                f /= 2.0;
+            }
+            if (c + r) < 0.95 * s0 {
+                done = false;
+                d[i] *= f;
+                for j in 0..n {
+                    b[(i, j)] /= f;
+                    b[(j, i)] *= f;
+                }
+            }
+        }
+        if done {
+            break;
+        }
+    }
+    (b, d)
+}
+
+/// The sampled-data loop over one control period T (SPEC §7): u_k is the law, linearised, at
+/// the samples, held while the plant runs (the exact transition of the held plant over T), and
+/// the observer states take one Euler step of T. Returns the one-period map, in balanced
+/// coordinates (its eigenvalues are the loop's), or None when nothing sampled feeds back.
+pub fn sampled_loop_map(
+    plant: &Plant,
+    model: &Model,
+    g: &Gains,
+    o: &ServoOptions,
+    t: f64,
+) -> Option<DMatrix<f64>> {
+    if t <= 0.0 {
+        return None;
+    }
+    let cont = ServoOptions {
+        control_period: 0.0,
+        ..o.clone()
+    };
+    let (kind, ac) = servo_loop_matrix(plant, model, g, &cont);
+    if kind == Loop::Plant {
+        return None;
+    }
+    let held = ServoOptions {
+        control_period: t,
+        ..o.clone()
+    };
+    let (_, ap) = servo_loop_matrix(plant, model, g, &held);
+    let (kq, _) = valve_coefficients(plant, o.x3, o.xv);
+    let b = 4.0 * plant.beta_e / plant.vt * kq * plant.kv;
+    if b == 0.0 || !b.is_finite() {
+        return None;
+    }
+    let n = ac.nrows();
+    // the law's share of ẋ3 in the continuous loop is b·u: u = K·(states)
+    let k: Vec<f64> = (0..n)
+        .map(|j| (ac[(2, j)] - if j < 3 { ap[(2, j)] } else { 0.0 }) / b)
+        .collect();
+    // x1 is in metres and x3 in pascals: work in the balanced coordinates of the loop
+    let (acb, d) = balance(&ac);
+    let mut aug = DMatrix::zeros(4, 4);
+    for i in 0..3 {
+        for j in 0..3 {
+            aug[(i, j)] = ap[(i, j)] * d[j] / d[i];
+        }
+    }
+    aug[(2, 3)] = b / d[2];
+    // [[Φ, Γ], [0, 1]] = exp([[A, b], [0, 0]]·T)
+    let e = (aug * t).exp();
+    let mut m = DMatrix::zeros(n, n);
+    for i in 0..n {
+        for j in 0..n {
+            m[(i, j)] = if i < 3 {
+                let phi = if j < 3 { e[(i, j)] } else { 0.0 };
+                phi + e[(i, 3)] * k[j] * d[j]
+            } else {
+                f64::from(u8::from(i == j)) + t * acb[(i, j)]
+            };
+        }
+    }
+    Some(m)
+}
+
+/// Spectral radius of [`sampled_loop_map`] at period `t` (> 1: the sampled loop diverges).
+pub fn sampled_loop_radius(
+    plant: &Plant,
+    model: &Model,
+    g: &Gains,
+    o: &ServoOptions,
+    t: f64,
+) -> Option<f64> {
+    let m = sampled_loop_map(plant, model, g, o, t)?;
+    Some(
+        balanced_eigenvalues(&m)
+            .iter()
+            .map(|l| l.norm())
+            .fold(0.0, f64::max),
     )
+}
+
+/// Scan of [`largest_stable_period`]: from t·SCAN_FROM up to t, STEP apart.
+const SCAN_FROM: f64 = 1e-3;
+const STEP: f64 = 1.02;
+
+/// The largest period up to `t` below which the sampled loop is stable all the way down (a log
+/// scan), or None when even the shortest period scanned is unstable.
+fn largest_stable_period(
+    plant: &Plant,
+    model: &Model,
+    g: &Gains,
+    o: &ServoOptions,
+    t: f64,
+) -> Option<f64> {
+    let stable = |tt: f64| sampled_loop_radius(plant, model, g, o, tt).is_some_and(|r| r < 1.0);
+    let mut best = None;
+    let mut tt = t * SCAN_FROM;
+    while tt <= t * (1.0 + 1e-12) && stable(tt) {
+        best = Some(tt);
+        tt *= STEP;
+    }
+    best
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1037,6 +1176,60 @@ mod tests {
             let f3 = c4m * (-m.ap * v - m.ctl * x3 + ql_m);
             dx[4] = -g.l3 * (f3 + rr + g.l3 * x3);
         }
+    }
+
+    /// As T → 0 the one-period map of the sampled loop is I + T·A of the continuous loop: each
+    /// eigenvalue μ(T) is 1 + λT + O(T²) for an eigenvalue λ of `servo_loop_matrix` (the
+    /// remainder falls a hundredfold from T = 1e-6 to 1e-7 s).
+    #[test]
+    fn sampled_map_tends_to_the_continuous_loop() {
+        let c = ServoConfig::paper();
+        for (kind, measured) in [
+            (ControllerKind::BacksteppingDob, false),
+            (ControllerKind::BacksteppingDob, true),
+            (ControllerKind::Pid, false),
+        ] {
+            let o = opts(kind, measured, 0.0);
+            let (_, a) = servo_loop_matrix(&c.plant, &c.model, &c.gains, &o);
+            let lam = balanced_eigenvalues(&a);
+            let remainder = |l: &Complex<f64>, t: f64| {
+                let m = sampled_loop_map(&c.plant, &c.model, &c.gains, &o, t).expect("a loop");
+                let mu = balanced_eigenvalues(&m);
+                assert_eq!(mu.len(), lam.len());
+                let want = Complex::new(1.0, 0.0) + l * t;
+                mu.iter()
+                    .map(|x| (x - want).norm())
+                    .fold(f64::INFINITY, f64::min)
+            };
+            for l in &lam {
+                let (e6, e7) = (remainder(l, 1e-6), remainder(l, 1e-7));
+                assert!(
+                    e6 < 0.05 * l.norm() * 1e-6,
+                    "{kind:?} {measured}: λ = {l}, {e6:e}"
+                );
+                assert!(
+                    e7 < e6 / 30.0 + 1e-11,
+                    "{kind:?} {measured}: λ = {l}, {e6:e} {e7:e}"
+                );
+            }
+        }
+    }
+
+    /// The paper's law sampled: stable at 5e-4 s, unstable at 1.5e-3 s (past the Euler limit of
+    /// its error dynamics, 2/1700 s); a plant ten times stiffer than the law's model diverges
+    /// above about 1e-5 s (the held pressure pole near 2e5 1/s).
+    #[test]
+    fn sampled_loop_radius_brackets_the_runs() {
+        let c = ServoConfig::paper();
+        let o = opts(ControllerKind::BacksteppingDob, false, 0.0);
+        let r = |p: &Plant, t: f64| sampled_loop_radius(p, &c.model, &c.gains, &o, t).unwrap();
+        assert!(r(&c.plant, 5e-4) < 1.0);
+        assert!(r(&c.plant, 1.5e-3) > 1.0);
+        let mut stiff = c.plant;
+        stiff.beta_e *= 10.0;
+        stiff.vt /= 10.0;
+        assert!(r(&stiff, 8e-6) < 1.0);
+        assert!(r(&stiff, 2e-5) > 1.0);
     }
 
     fn opts(controller: ControllerKind, measured: bool, control_period: f64) -> ServoOptions {
