@@ -260,6 +260,7 @@ pub(crate) fn guidance_dict<'py>(py: Python<'py>, g: &Guidance) -> PyResult<Boun
         limits.set_item(method_name(l.method), (l.dt_max, l.mode))?;
     }
     d.set_item("limits", limits)?;
+    d.set_item("sampled_loop", g.sampled_loop)?;
     Ok(d)
 }
 

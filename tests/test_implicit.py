@@ -190,6 +190,27 @@ def test_guidance_refuses_exactly_the_diverging_servo_runs(over, refused):
         assert r.status == 0 and r.metrics["max_abs_e"] < 1e-3, r.metrics
 
 
+def test_sampled_loop_suggestion_runs_and_is_reported(capsys):
+    """The refusal of a diverging control period names a period on the dt grid; that period runs,
+    and `ehpy stability` prints the sampled loop's spectral radius."""
+    sc = PAPER.replace(**STIFF_PLANT, **{"sim.control_period": 2e-4, "sim.t_end": 1.2})
+    g = guidance.check(sc)
+    rho, safe = g.sampled_loop
+    assert g.unstable and rho > 1.0 and safe is not None and safe < 2e-4
+    with pytest.raises(ScenarioError) as e:
+        ehpy.simulate(sc)
+    msg = str(e.value)
+    assert "sim.control_period" in msg and "spectral radius" in msg, msg
+    suggested = float(msg.split("use control_period <= ")[1].split(",")[0].split(" ")[0])
+    assert abs(suggested / 1e-5 - round(suggested / 1e-5)) < 1e-9  # a multiple of dt
+    r = _sim(sc, **{"sim.control_period": suggested})
+    assert r.status == 0 and r.metrics["max_abs_e"] < 1e-3, r.metrics
+    # the paper's law at 5e-4 s: stable for every period up to it
+    ok = guidance.check(PAPER.replace(**{"sim.control_period": 5e-4}))
+    assert ok.sampled_loop[0] < 1.0 and ok.sampled_loop[1] == pytest.approx(5e-4)
+    assert any("spectral radius" in line and "up to 5.0e-4 s" in line for line in ok.lines())
+
+
 def _hydcyl_const(**over):
     """hydcyl at constant pump flow (no breakpoints, so any dt fits the grid), 1 s: it settles at
     p1 = p2 = p3 = Q/C2 within ~0.2 s."""

@@ -43,7 +43,8 @@ def simulate_servo_batch(
     first_index: int = 0,
 ) -> dict[str, Any]: ...
 # step-size guidance: verdict ("ok" | "inaccurate" | "unstable"), message, warnings, method, dt,
-# modes [(name, |λ|, kind, damping, sampling period or None)], limits {method: (dt_max, mode index)}
+# modes [(name, |λ|, kind, damping, sampling period or None)], limits {method: (dt_max, mode index)},
+# sampled_loop (spectral radius, largest period stable all the way down or None) or None
 def servo_guidance(
     numbers: dict[str, float], texts: dict[str, str], tables: dict[str, tuple[list[float], list[float]]]
 ) -> dict[str, Any]: ...

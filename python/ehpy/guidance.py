@@ -75,6 +75,9 @@ class Guidance:
     modes: list[Mode]
     # method -> (limit dt [s], inf for none; index into modes of the mode that sets it)
     limits: dict[str, tuple[float, int | None]] = field(default_factory=dict)
+    # a sampled law: (spectral radius of the sampled-data loop's one-period map, the largest
+    # period up to control_period below which it is stable all the way down, or None)
+    sampled_loop: tuple[float, float | None] | None = None
 
     @property
     def unstable(self) -> bool:
@@ -124,6 +127,12 @@ class Guidance:
             lim, _ = self.limits[m]
             lims.append(f"{m} {_e(lim)} s" if math.isfinite(lim) else f"{m} none")
         out.append("  limit dt per method: " + ", ".join(lims))
+        if self.sampled_loop is not None:
+            rho, safe = self.sampled_loop
+            upto = (f"stable for every period up to {_e(safe)} s" if safe is not None
+                    else "no shorter period scanned is stable")
+            out.append(f"  sampled loop (plant held over control_period = {self.control_period:g} s, law and "
+                       f"observers once a period): spectral radius {rho:.4f}; {upto}")
         out.append("  modes (fastest first):")
         for md in self.modes:
             note = ""
@@ -162,8 +171,10 @@ def check(scenario: Any) -> Guidance:
     modes = [Mode(str(n), float(mag), str(kind), float(z), None if p is None else float(p))
              for n, mag, kind, z, p in g["modes"]]
     limits = {str(k): (float(v[0]), None if v[1] is None else int(v[1])) for k, v in g["limits"].items()}
+    sl = g.get("sampled_loop")
+    sampled = None if sl is None else (float(sl[0]), None if sl[1] is None else float(sl[1]))
     out = Guidance(sc.source, str(g["method"]), float(g["dt"]), float(sim.get("control_period", 0.0)),
-                   str(g["verdict"]), str(g["message"]), [str(w) for w in g["warnings"]], modes, limits)
+                   str(g["verdict"]), str(g["message"]), [str(w) for w in g["warnings"]], modes, limits, sampled)
     sc.__dict__["_guidance"] = out
     return out
 

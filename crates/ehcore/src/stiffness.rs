@@ -191,6 +191,9 @@ pub struct Guidance {
     pub warnings: Vec<String>,
     /// A one-paragraph summary suitable for a log or an error message.
     pub message: String,
+    /// A sampled law: the spectral radius of the sampled-data loop's one-period map, and the
+    /// largest period up to the configured one below which it is stable all the way down.
+    pub sampled_loop: Option<(f64, Option<f64>)>,
 }
 
 impl Guidance {
@@ -338,6 +341,7 @@ pub fn assess(modes: Vec<Mode>, method: Method, dt: f64) -> Guidance {
         verdict,
         warnings,
         message,
+        sampled_loop: None,
     }
 }
 
@@ -732,14 +736,22 @@ pub fn servo_guidance(c: &ServoConfig) -> Guidance {
     let t = o.control_period;
     if let Some(rho) = sampled_loop_radius(&c.plant, &c.model, &c.gains, &o, t) {
         let safe = largest_stable_period(&c.plant, &c.model, &c.gains, &o, t);
+        g.sampled_loop = Some((rho, safe));
         // stable at t but not at some shorter period: an island between resonances of the
         // held plant, which the nonlinear loop does not keep
         let island = rho < 1.0 && safe.is_none_or(|s| s < t / STEP);
         if rho >= 1.0 || island {
-            let fix = safe.map_or_else(
-                || format!("no period down to {:.1e} is stable", t * SCAN_FROM),
-                |s| format!("use control_period <= {s:.1e}"),
-            );
+            // control_period is a multiple of dt
+            let dt = c.sim.dt;
+            let fix = match safe {
+                None => format!("no period down to {:.1e} is stable", t * SCAN_FROM),
+                Some(s) if s >= dt => {
+                    format!("use control_period <= {:.1e}", (s / dt).floor() * dt)
+                }
+                Some(s) => format!(
+                    "only periods below {s:.1e} are stable, shorter than dt = {dt:.1e}: run the law continuously (control_period = 0) or refine dt"
+                ),
+            };
             let what = if island {
                 format!(
                     "is stable at this period ({rho:.3}) only in a window: shorter periods diverge"
@@ -898,12 +910,22 @@ fn largest_stable_period(
     o: &ServoOptions,
     t: f64,
 ) -> Option<f64> {
-    let stable = |tt: f64| sampled_loop_radius(plant, model, g, o, tt).is_some_and(|r| r < 1.0);
+    scan_up(t, |tt| {
+        sampled_loop_radius(plant, model, g, o, tt).is_some_and(|r| r < 1.0)
+    })
+}
+
+/// The largest period up to `t` below which `stable` holds all the way down (a log scan from
+/// t·SCAN_FROM), or None when it fails at the shortest period.
+fn scan_up(t: f64, stable: impl Fn(f64) -> bool) -> Option<f64> {
     let mut best = None;
     let mut tt = t * SCAN_FROM;
-    while tt <= t * (1.0 + 1e-12) && stable(tt) {
+    while tt < t && stable(tt) {
         best = Some(tt);
         tt *= STEP;
+    }
+    if tt >= t && stable(t) {
+        best = Some(t);
     }
     best
 }
