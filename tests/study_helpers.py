@@ -1,6 +1,9 @@
-"""Shared by the study tests: a study dict with overrides merged in, and a quiet run of it."""
+"""Shared by the study tests: a study dict with overrides merged in, a quiet run of it, and the
+check that a bad study is refused with one line before anything is written."""
 
+import pytest
 from ehpy import study as st
+from ehpy.errors import ScenarioError
 
 
 def merged(d, over):
@@ -16,3 +19,12 @@ def merged(d, over):
 def run(spec, tmp_path, name="out", **kw):
     kw.setdefault("progress", False)
     return st.run_study(spec, out=tmp_path / name, **kw)
+
+
+def assert_refused_before_work(d, tmp_path, key):
+    """`d` raises a one-line ScenarioError naming `key`, and leaves no output folder."""
+    with pytest.raises(ScenarioError) as ei:
+        st.run_study(d, out=tmp_path / "out", progress=False)
+    msg = str(ei.value)
+    assert "\n" not in msg and key in msg, msg
+    assert not (tmp_path / "out").exists()

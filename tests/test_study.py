@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from ehpy import study as st
 from ehpy.errors import ScenarioError
-from study_helpers import merged, run
+from study_helpers import assert_refused_before_work, merged, run
 
 SHORT = {"sim.t_end": 0.4, "sim.t_skip": 0.1}
 
@@ -87,12 +87,7 @@ BAD = [
 def test_bad_studies_are_refused_before_work(tmp_path, over, key):
     d = small()
     d.update(over)
-    with pytest.raises(ScenarioError) as ei:
-        st.run_study(d, out=tmp_path / "out", progress=False)
-    msg = str(ei.value)
-    assert "\n" not in msg
-    assert key in msg, msg
-    assert not (tmp_path / "out").exists()
+    assert_refused_before_work(d, tmp_path, key)
 
 
 def test_study_file_errors_name_the_file(tmp_path):

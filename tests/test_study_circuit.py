@@ -17,7 +17,7 @@ import pytest
 from ehpy import cli
 from ehpy import study as st
 from ehpy.errors import ScenarioError
-from study_helpers import merged, run
+from study_helpers import assert_refused_before_work, merged, run
 
 # hydcyl4 to just past the flow drop at 0.05 s: 6000 steps a run
 SHORT = {"sim.t_end": 0.06}
@@ -127,11 +127,7 @@ BAD = [
 def test_bad_circuit_studies_are_refused_before_work(tmp_path, over, key):
     d = circ()
     d.update(over)
-    with pytest.raises(ScenarioError) as ei:
-        st.run_study(d, out=tmp_path / "out", progress=False)
-    msg = str(ei.value)
-    assert "\n" not in msg and key in msg, msg
-    assert not (tmp_path / "out").exists()
+    assert_refused_before_work(d, tmp_path, key)
 
 
 def test_cli_bad_key_and_controllers_exit_2_with_one_line(tmp_path, capsys):
