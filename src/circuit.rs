@@ -124,7 +124,10 @@ fn simulate_circuit<'py>(
         rod.as_ref(),
     )?;
     cfg.validate().map_err(PyValueError::new_err)?;
-    let out = crate::run_detached(py, None, false, |cancel, _| simulate(&cfg, cancel))?;
+    // a circuit step costs about ten servo steps per cylinder (the loop's Newton solve)
+    let weight = 10.0 * cfg.cylinders.len() as f64;
+    let inline = cfg.sim.n_steps() as f64 * weight <= crate::INLINE_STEPS;
+    let out = crate::run_detached(py, None, inline, |cancel, _| simulate(&cfg, cancel))?;
     if out.status == STATUS_CANCELLED {
         return Err(PyKeyboardInterrupt::new_err("circuit run cancelled"));
     }
