@@ -10,6 +10,7 @@ use ehcore::config::{Method, Sim};
 use ehcore::table::Table;
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2};
+use pyo3::conversion::FromPyObjectOwned;
 use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
@@ -27,19 +28,27 @@ fn table(what: &str, tv: (Vec<f64>, Vec<f64>)) -> PyResult<Table> {
     Table::new(tv.0, tv.1).map_err(|e| PyValueError::new_err(format!("{what}: {e}")))
 }
 
-/// The run configuration from the keyword arguments of `simulate_circuit`.
-fn circuit_config(
-    t_end: f64,
-    dt: f64,
-    method: &str,
-    save_every: usize,
-    t_skip: f64,
-    c2: f64,
-    flow: (Vec<f64>, Vec<f64>),
-    cylinders: &[Bound<'_, PyDict>],
-    rod: Option<&Bound<'_, PyDict>>,
-) -> PyResult<CircuitConfig> {
-    let method = match method {
+fn item<'py, T: FromPyObjectOwned<'py>>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<T> {
+    match d.get_item(key)? {
+        Some(v) => v
+            .extract()
+            .map_err(|_| PyValueError::new_err(format!("circuit configuration {key}: wrong type"))),
+        None => Err(PyValueError::new_err(format!(
+            "circuit configuration: missing key {key}"
+        ))),
+    }
+}
+
+/// The run configuration from the dict `ehpy.circuit.core_args` builds: t_end, dt, method,
+/// save_every, t_skip, c2, flow = (t, q), cylinders (one dict each: k, ac, v30, beta, cd, rho,
+/// c1, p3_0, area = (t, a)) and rod (m, inertia, length, g) or None.
+fn circuit_config(config: &Bound<'_, PyDict>) -> PyResult<CircuitConfig> {
+    let method: String = item(config, "method")?;
+    let cylinders: Vec<Bound<'_, PyDict>> = item(config, "cylinders")?;
+    let rod: Option<Bound<'_, PyDict>> = item(config, "rod")?;
+    let rod = rod.as_ref();
+    let flow: (Vec<f64>, Vec<f64>) = item(config, "flow")?;
+    let method = match method.as_str() {
         "euler" => Method::Euler,
         "rk4" => Method::Rk4,
         "implicit" => Method::Implicit,
@@ -78,51 +87,30 @@ fn circuit_config(
         None => None,
     };
     Ok(CircuitConfig {
-        c2,
+        c2: item(config, "c2")?,
         flow: table("pump.flow", flow)?,
         cylinders: cyls,
         rod,
         sim: Sim {
-            t_end,
-            dt,
+            t_end: item(config, "t_end")?,
+            dt: item(config, "dt")?,
             method,
-            save_every,
+            save_every: item(config, "save_every")?,
             control_period: 0.0,
-            t_skip,
+            t_skip: item(config, "t_skip")?,
         },
     })
 }
 
-/// Runs one circuit (SPEC §5). `cylinders` holds one dict per cylinder with k, ac, v30, beta,
-/// cd, rho, c1, p3_0 and area = (t, a); `rod` a dict with m, inertia, length, g, or None.
-/// Returns t, q_pump, p1 (T,), p2, p3, x, v, q, area (T × cylinders), with a rod z, z_dot,
+/// Runs one circuit (SPEC §5) of the configuration dict of [`circuit_config`]. Returns t, q_pump, p1 (T,), p2, p3, x, v, q, area (T × cylinders), with a rod z, z_dot,
 /// theta, theta_dot (T,), and metrics (dict), status, t_stop. Raises ValueError when the
 /// configuration is invalid and KeyboardInterrupt on Ctrl-C.
 #[pyfunction]
-#[pyo3(signature = (*, t_end, dt, method, save_every, t_skip, c2, flow, cylinders, rod=None))]
 fn simulate_circuit<'py>(
     py: Python<'py>,
-    t_end: f64,
-    dt: f64,
-    method: &str,
-    save_every: usize,
-    t_skip: f64,
-    c2: f64,
-    flow: (Vec<f64>, Vec<f64>),
-    cylinders: Vec<Bound<'py, PyDict>>,
-    rod: Option<Bound<'py, PyDict>>,
+    config: &Bound<'py, PyDict>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let cfg = circuit_config(
-        t_end,
-        dt,
-        method,
-        save_every,
-        t_skip,
-        c2,
-        flow,
-        &cylinders,
-        rod.as_ref(),
-    )?;
+    let cfg = circuit_config(config)?;
     cfg.validate().map_err(PyValueError::new_err)?;
     // a circuit step costs about ten servo steps per cylinder (the loop's Newton solve)
     let weight = 10.0 * cfg.cylinders.len() as f64;
@@ -158,33 +146,14 @@ fn simulate_circuit<'py>(
 }
 
 /// Step-size guidance for a circuit (ehcore::circuit::guidance: the worst-case modes against
-/// the method at dt), same keyword arguments as `simulate_circuit`; the dict of
+/// the method at dt) of the configuration dict of `simulate_circuit`; the dict of
 /// `servo_guidance`.
 #[pyfunction]
-#[pyo3(signature = (*, t_end, dt, method, save_every, t_skip, c2, flow, cylinders, rod=None))]
 fn circuit_guidance<'py>(
     py: Python<'py>,
-    t_end: f64,
-    dt: f64,
-    method: &str,
-    save_every: usize,
-    t_skip: f64,
-    c2: f64,
-    flow: (Vec<f64>, Vec<f64>),
-    cylinders: Vec<Bound<'py, PyDict>>,
-    rod: Option<Bound<'py, PyDict>>,
+    config: &Bound<'py, PyDict>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let cfg = circuit_config(
-        t_end,
-        dt,
-        method,
-        save_every,
-        t_skip,
-        c2,
-        flow,
-        &cylinders,
-        rod.as_ref(),
-    )?;
+    let cfg = circuit_config(config)?;
     cfg.validate().map_err(PyValueError::new_err)?;
     crate::guidance_dict(py, &guidance(&cfg))
 }
@@ -198,54 +167,18 @@ fn circuit_guidance<'py>(
 /// × T, None without a rod). Raises ValueError for an unknown key or a shape mismatch and
 /// KeyboardInterrupt on Ctrl-C.
 #[pyfunction]
-#[pyo3(signature = (*, t_end, dt, method, save_every, t_skip, c2, flow, cylinders, keys, values, rod=None, keep=false, threads=None, progress=None))]
+#[pyo3(signature = (config, keys, values, keep=false, threads=None, progress=None))]
 fn simulate_circuit_batch<'py>(
     py: Python<'py>,
-    t_end: f64,
-    dt: f64,
-    method: &str,
-    save_every: usize,
-    t_skip: f64,
-    c2: f64,
-    flow: (Vec<f64>, Vec<f64>),
-    cylinders: Vec<Bound<'py, PyDict>>,
+    config: &Bound<'py, PyDict>,
     keys: Vec<String>,
     values: PyReadonlyArray2<'py, f64>,
-    rod: Option<Bound<'py, PyDict>>,
     keep: bool,
     threads: Option<usize>,
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let base = circuit_config(
-        t_end,
-        dt,
-        method,
-        save_every,
-        t_skip,
-        c2,
-        flow,
-        &cylinders,
-        rod.as_ref(),
-    )?;
-    let arr = values.as_array();
-    let (n, k) = arr.dim();
-    if k != keys.len() {
-        return Err(PyValueError::new_err(format!(
-            "values has {k} columns for {} keys",
-            keys.len()
-        )));
-    }
-    if n == 0 {
-        return Err(PyValueError::new_err("a batch needs at least one run"));
-    }
-    let vals: Vec<f64> = arr.iter().copied().collect();
-    let threads = threads
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        })
-        .max(1);
+    let base = circuit_config(config)?;
+    let (n, vals) = crate::batch_values(&values, keys.len())?;
     let pool = crate::pool(threads)?;
     let progress: Option<Py<PyAny>> = progress.map(|p| p.unbind());
     let result = crate::run_detached(

@@ -41,7 +41,33 @@ fn servo_config(
     Ok(c)
 }
 
-pub(crate) fn pool(threads: usize) -> PyResult<Arc<rayon::ThreadPool>> {
+/// The overrides of a batch, row-major, after checking their shape: (runs, values).
+pub(crate) fn batch_values(
+    values: &PyReadonlyArray2<'_, f64>,
+    n_keys: usize,
+) -> PyResult<(usize, Vec<f64>)> {
+    let arr = values.as_array();
+    let (n, k) = arr.dim();
+    if k != n_keys {
+        return Err(PyValueError::new_err(format!(
+            "values has {k} columns for {n_keys} keys"
+        )));
+    }
+    if n == 0 {
+        return Err(PyValueError::new_err("a batch needs at least one run"));
+    }
+    Ok((n, arr.iter().copied().collect()))
+}
+
+/// The rayon pool of `threads` threads (None: one per core), made once per size.
+pub(crate) fn pool(threads: Option<usize>) -> PyResult<Arc<rayon::ThreadPool>> {
+    let threads = threads
+        .unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        })
+        .max(1);
     static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
     let mut pools = POOLS.get_or_init(Default::default).lock().unwrap();
     if let Some(p) = pools.get(&threads) {
@@ -142,17 +168,7 @@ fn simulate_servo_batch<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let first = first_index;
     let base = servo_config(numbers, texts, tables)?;
-    let arr = values.as_array();
-    let (n, k) = arr.dim();
-    if k != keys.len() {
-        return Err(PyValueError::new_err(format!(
-            "values has {k} columns for {} keys",
-            keys.len()
-        )));
-    }
-    if n == 0 {
-        return Err(PyValueError::new_err("a batch needs at least one run"));
-    }
+    let (n, vals) = batch_values(&values, keys.len())?;
     let bytes = batch_bytes(&base, n, keep);
     if let Some(limit) = max_bytes {
         if bytes > limit {
@@ -165,17 +181,10 @@ fn simulate_servo_batch<'py>(
     }
     let ov = Overrides {
         keys,
-        values: arr.iter().copied().collect(),
+        values: vals,
         n,
         first,
     };
-    let threads = threads
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        })
-        .max(1);
     let pool = pool(threads)?;
     let progress: Option<Py<PyAny>> = progress.map(|p| p.unbind());
     let weight = if base.sim.method == Method::Implicit {

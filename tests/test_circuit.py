@@ -252,7 +252,7 @@ def test_breakpoint_off_grid_is_refused():
     args = circuit.core_args(sc.resolved)
     args.update(dt=1e-4, flow=(flow["t"], flow["q"]))
     with pytest.raises(ValueError, match="pump.flow: breakpoint t = 0.040005 is not on the time grid"):
-        _core.simulate_circuit(**args)
+        _core.simulate_circuit(args)
 
 
 @pytest.mark.parametrize("change, key", [

@@ -54,46 +54,17 @@ CIRCUIT_SCALAR_SIGNALS: list[str]
 CIRCUIT_CYLINDER_SIGNALS: list[str]
 CIRCUIT_ROD_SIGNALS: list[str]
 
-def simulate_circuit(
-    *,
-    t_end: float,
-    dt: float,
-    method: str,
-    save_every: int,
-    t_skip: float,
-    c2: float,
-    flow: tuple[list[float], list[float]],
-    cylinders: list[dict[str, Any]],
-    rod: dict[str, float] | None = None,
-) -> dict[str, Any]: ...
-def circuit_guidance(
-    *,
-    t_end: float,
-    dt: float,
-    method: str,
-    save_every: int,
-    t_skip: float,
-    c2: float,
-    flow: tuple[list[float], list[float]],
-    cylinders: list[dict[str, Any]],
-    rod: dict[str, float] | None = None,
-) -> dict[str, Any]: ...
+# config: t_end, dt, method, save_every, t_skip, c2, flow (t, q), cylinders [{k, ac, v30, beta,
+# cd, rho, c1, p3_0, area (t, a)}], rod {m, inertia, length, g} or None (ehpy.circuit.core_args)
+def simulate_circuit(config: dict[str, Any]) -> dict[str, Any]: ...
+def circuit_guidance(config: dict[str, Any]) -> dict[str, Any]: ...
 # a batch: numeric override keys (pump.c2, pump.q_scale, valve.cd, cylinder[1].k, rod.m, ...)
 # with values (n, len(keys)); metrics (n, M), names, invalid [(run, reason)]; with keep t, traj,
 # traj_cylinder (n, S, T, cylinders) and traj_rod (or None), else all None
 def simulate_circuit_batch(
-    *,
-    t_end: float,
-    dt: float,
-    method: str,
-    save_every: int,
-    t_skip: float,
-    c2: float,
-    flow: tuple[list[float], list[float]],
-    cylinders: list[dict[str, Any]],
+    config: dict[str, Any],
     keys: list[str],
     values: npt.NDArray[np.float64],
-    rod: dict[str, float] | None = None,
     keep: bool = False,
     threads: int | None = None,
     progress: Callable[[int], Any] | None = None,

@@ -179,7 +179,7 @@ def _check_numerics(r: dict[str, Any], source: str) -> None:
 
 
 def core_args(resolved: Mapping[str, Any]) -> dict[str, Any]:
-    """Keyword arguments of ``_core.simulate_circuit`` for a resolved scenario."""
+    """The configuration dict ``_core.simulate_circuit`` takes, for a resolved scenario."""
     sim, pump, valve = resolved["sim"], resolved["pump"], resolved["valve"]
     rod = resolved.get("rod")
     cylinders = []
@@ -208,7 +208,7 @@ def simulate(resolved: Mapping[str, Any], source: str) -> Any:
     from .result import Result
 
     try:
-        out = _core.simulate_circuit(**core_args(resolved))
+        out = _core.simulate_circuit(core_args(resolved))
     except ValueError as e:
         raise ScenarioError(source, "", "", str(e)) from None
     t = out.pop("t")

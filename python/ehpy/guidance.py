@@ -163,7 +163,7 @@ def check(scenario: Any) -> Guidance:
     if sc.model == "circuit":
         from . import circuit
         try:
-            g = _core.circuit_guidance(**circuit.core_args(sc.resolved))
+            g = _core.circuit_guidance(circuit.core_args(sc.resolved))
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
     else:

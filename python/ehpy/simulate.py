@@ -84,7 +84,7 @@ def _circuit_batch(sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep:
     keys, cols = circuit.batch_columns(sc.resolved, overrides)
     values = np.ascontiguousarray(np.column_stack(cols)) if cols else np.zeros((n, 0))
     try:
-        out = _core.simulate_circuit_batch(**circuit.core_args(sc.resolved), keys=keys, values=values, keep=keep,
+        out = _core.simulate_circuit_batch(circuit.core_args(sc.resolved), keys, values, keep=keep,
                                            threads=threads, progress=cb)
     except ValueError as e:
         raise ScenarioError(sc.source, "", "", str(e)) from None
