@@ -28,3 +28,21 @@ def assert_refused_before_work(d, tmp_path, key):
     msg = str(ei.value)
     assert "\n" not in msg and key in msg, msg
     assert not (tmp_path / "out").exists()
+
+
+def interrupt_chunk(monkeypatch, at):
+    """Makes the `at`-th call of the chunk function (once) raise KeyboardInterrupt, as Ctrl-C
+    would; returns the list of the first runs of the chunks it was called for."""
+    calls = []
+    real = st.run_chunk
+    left = [at]
+
+    def flaky(*a, **k):
+        calls.append(a[4])
+        if len(calls) == left[0]:
+            left[0] = 0
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(st, "run_chunk", flaky)
+    return calls

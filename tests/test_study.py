@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from ehpy import study as st
 from ehpy.errors import ScenarioError
-from study_helpers import assert_refused_before_work, merged, run
+from study_helpers import assert_refused_before_work, interrupt_chunk, merged, run
 
 SHORT = {"sim.t_end": 0.4, "sim.t_skip": 0.1}
 
@@ -286,16 +286,7 @@ def test_trajectories_keep_and_match_metrics_only(tmp_path):
 def test_resume_completes_without_redoing_chunks(tmp_path, monkeypatch):
     d = small(n=48)
     whole = run(d, tmp_path, "whole", chunk_size=48).metrics
-    calls = []
-    real = st.run_chunk
-
-    def flaky(*a, **k):
-        calls.append(a[4])
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(st, "run_chunk", flaky)
+    calls = interrupt_chunk(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         run(d, tmp_path, chunk_size=16)
     out = tmp_path / "out"

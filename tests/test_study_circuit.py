@@ -17,7 +17,7 @@ import pytest
 from ehpy import cli
 from ehpy import study as st
 from ehpy.errors import ScenarioError
-from study_helpers import assert_refused_before_work, merged, run
+from study_helpers import assert_refused_before_work, interrupt_chunk, merged, run
 
 # hydcyl4 to just past the flow drop at 0.05 s: 6000 steps a run
 SHORT = {"sim.t_end": 0.06}
@@ -208,18 +208,7 @@ def test_hydrod_study_envelope_is_p1_and_z(tmp_path):
 def test_resume_after_a_partial_run_gives_the_whole_table(tmp_path, monkeypatch):
     d = circ(n=12)
     whole = run(d, tmp_path, "whole", chunk_size=12).metrics
-    calls = []
-    fail_at = [2]  # the second chunk is interrupted, once
-    real = st.run_chunk
-
-    def flaky(*a, **k):
-        calls.append(a[4])
-        if len(calls) == fail_at[0]:
-            fail_at[0] = 0
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(st, "run_chunk", flaky)
+    calls = interrupt_chunk(monkeypatch, 2)  # the second chunk is interrupted, once
     with pytest.raises(KeyboardInterrupt):
         run(d, tmp_path, chunk_size=4)
     out = tmp_path / "out"

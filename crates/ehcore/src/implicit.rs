@@ -1041,20 +1041,13 @@ mod tests {
     }
 
     #[test]
-    fn observed_order_sdirk2() {
-        let p = observed_orders(Scheme::Sdirk2);
-        eprintln!("SDIRK2 observed orders on forced Van der Pol: {p:?}");
-        for q in &p[1..] {
-            assert!((q - 2.0).abs() < 0.15, "orders {p:?}");
-        }
-    }
-
-    #[test]
-    fn observed_order_sdirk3() {
-        let p = observed_orders(Scheme::Sdirk3);
-        eprintln!("SDIRK3 observed orders on forced Van der Pol: {p:?}");
-        for q in &p[1..] {
-            assert!((q - 3.0).abs() < 0.25, "orders {p:?}");
+    fn observed_orders_on_forced_van_der_pol() {
+        for (scheme, order, tol) in [(Scheme::Sdirk2, 2.0, 0.15), (Scheme::Sdirk3, 3.0, 0.25)] {
+            let p = observed_orders(scheme);
+            eprintln!("{scheme:?} observed orders on forced Van der Pol: {p:?}");
+            for q in &p[1..] {
+                assert!((q - order).abs() < tol, "{scheme:?} orders {p:?}");
+            }
         }
     }
 
