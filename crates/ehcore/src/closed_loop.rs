@@ -223,6 +223,24 @@ impl<const L: usize> OdeSystem for ImplicitLoop<'_, L> {
     }
 }
 
+/// `run_inner` compiled with a target feature enabled; callers check the CPU has it.
+macro_rules! simd_variant {
+    ($(#[$doc:meta])* $name:ident, $feature:literal) => {
+        $(#[$doc])*
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        unsafe fn $name<const FAST: bool>(
+            &self,
+            runs: [u64; L],
+            traj: &mut [f64],
+            metrics: &mut [f64],
+            cancel: &AtomicBool,
+        ) -> [Outcome; L] {
+            self.run_inner::<FAST>(runs, traj, metrics, cancel)
+        }
+    };
+}
+
 impl<const L: usize> Group<L> {
     /// `cfgs` must share structure and grid (the batch runner guarantees it).
     pub fn new(cfgs: [&ServoConfig; L]) -> Self {
@@ -783,31 +801,16 @@ impl<const L: usize> Group<L> {
         self.run_inner::<FAST>(runs, traj, metrics, cancel)
     }
 
-    /// The same loop compiled for AVX2 (no FMA: results stay bit-identical to the SSE2 build).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn run_avx2<const FAST: bool>(
-        &self,
-        runs: [u64; L],
-        traj: &mut [f64],
-        metrics: &mut [f64],
-        cancel: &AtomicBool,
-    ) -> [Outcome; L] {
-        self.run_inner::<FAST>(runs, traj, metrics, cancel)
-    }
-
-    /// Wide lanes on AVX-512 (again without FMA, so the numbers do not change).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn run_avx512<const FAST: bool>(
-        &self,
-        runs: [u64; L],
-        traj: &mut [f64],
-        metrics: &mut [f64],
-        cancel: &AtomicBool,
-    ) -> [Outcome; L] {
-        self.run_inner::<FAST>(runs, traj, metrics, cancel)
-    }
+    simd_variant!(
+        /// The same loop compiled for AVX2 (no FMA: results stay bit-identical to the SSE2 build).
+        run_avx2,
+        "avx2"
+    );
+    simd_variant!(
+        /// Wide lanes on AVX-512 (again without FMA, so the numbers do not change).
+        run_avx512,
+        "avx512f"
+    );
 
     #[inline(always)]
     fn run_inner<const FAST: bool>(
