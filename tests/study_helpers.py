@@ -5,6 +5,24 @@ import pytest
 from ehpy import study as st
 from ehpy.errors import ScenarioError
 
+# the paper's loop, short: 0.4 s with metrics after 0.1 s
+SHORT = {"sim.t_end": 0.4, "sim.t_skip": 0.1}
+
+
+def servo_study(n, seed, sampler, third_key, third_spec):
+    """A paired study of `paper` (with and without the DOB) varying βe, m and one more key."""
+    return {
+        "scenario": "paper", "n": n, "seed": seed, "sampler": sampler,
+        "controllers": ["backstepping-dob", "backstepping"],
+        "set": dict(SHORT),
+        "vary": {
+            "plant.beta_e": {"dist": "uniform", "rel": 0.3},
+            "plant.m": {"dist": "uniform", "low": 5.0, "high": 30.0},
+            third_key: third_spec,
+        },
+        "output": {"envelope": 0, "plots": False},
+    }
+
 
 def merged(d, over):
     """`d` with `over` applied; a dict value updates the section of the same name."""

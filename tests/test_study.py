@@ -8,23 +8,11 @@ import pandas as pd
 import pytest
 from ehpy import study as st
 from ehpy.errors import ScenarioError
-from study_helpers import assert_refused_before_work, interrupt_chunk, merged, run
-
-SHORT = {"sim.t_end": 0.4, "sim.t_skip": 0.1}
+from study_helpers import SHORT, assert_refused_before_work, interrupt_chunk, merged, run, servo_study
 
 
 def small(n=12, **over):
-    d = {
-        "scenario": "paper", "n": n, "seed": 7, "sampler": "lhs",
-        "controllers": ["backstepping-dob", "backstepping"],
-        "set": dict(SHORT),
-        "vary": {
-            "plant.beta_e": {"dist": "uniform", "rel": 0.3},
-            "plant.m": {"dist": "uniform", "low": 5.0, "high": 30.0},
-            "disturbance.amplitude": {"dist": "normal", "mean": 100.0, "std": 30.0},
-        },
-        "output": {"envelope": 0, "plots": False},
-    }
+    d = servo_study(n, 7, "lhs", "disturbance.amplitude", {"dist": "normal", "mean": 100.0, "std": 30.0})
     return merged(d, over)
 
 

@@ -11,22 +11,11 @@ import numpy as np
 import pandas as pd
 import pytest
 from ehpy import study as st
-
-SHORT = {"sim.t_end": 0.4, "sim.t_skip": 0.1}
+from study_helpers import SHORT, servo_study
 
 
 def study(n=40, **over):
-    d = {
-        "scenario": "paper", "n": n, "seed": 3, "sampler": "sobol",
-        "controllers": ["backstepping-dob", "backstepping"],
-        "set": dict(SHORT),
-        "vary": {
-            "plant.beta_e": {"dist": "uniform", "rel": 0.3},
-            "plant.m": {"dist": "uniform", "low": 5.0, "high": 30.0},
-            "plant.ctl": {"dist": "loguniform", "low": 1e-14, "high": 3e-13},
-        },
-        "output": {"envelope": 0, "plots": False},
-    }
+    d = servo_study(n, 3, "sobol", "plant.ctl", {"dist": "loguniform", "low": 1e-14, "high": 3e-13})
     d.update(over)
     return d
 
