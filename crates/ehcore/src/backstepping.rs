@@ -109,9 +109,10 @@ impl<const L: usize> Law<L> {
             * self.inv_ap
     }
 
-    /// The control u = φ/g · 1/√head as its two factors (`ps` is the supply pressure the
-    /// controller assumes): the plant multiplies by the first before the second (a division) is
-    /// ready, which takes the division off the loop's critical path.
+    /// The control u = φ/g / √head as its two factors: φ/g and the law's head Ps − sgn(φ)·x3,
+    /// floored at eps·Ps (`ps` is the supply pressure the controller assumes). The plant folds
+    /// the head into its own valve root, which takes a division and a root off the loop's
+    /// critical path (see `closed_loop`).
     #[inline(always)]
     pub fn control(
         &self,
@@ -123,19 +124,16 @@ impl<const L: usize> Law<L> {
         d3_hat: V<L>,
         ps: V<L>,
     ) -> (V<L>, V<L>) {
-        let floor = self.eps * ps;
-        if L > 1 {
-            // lanes are throughput-bound: one root of the head that applies
-            let phi = self.phi(r, x1, v, x3, d_hat, d3_hat);
-            let inv = 1.0 / (ps - phi.sgn1() * x3).max(floor).sqrt();
-            return (phi * self.inv_gain, inv);
-        }
-        // one run is latency-bound: both heads' roots start before φ is known
-        let heads = V([(ps - x3).0[0], (ps + x3).0[0]]).max(V::splat(floor.0[0]));
-        let inv = 1.0 / heads.sqrt();
-        let phi = self.phi(r, x1, v, x3, d_hat, d3_hat);
-        let pick = V::select_pos(phi.sgn1(), V::splat(inv.0[0]), V::splat(inv.0[1]));
-        (phi * self.inv_gain, pick)
+        let phi_g = self.phi(r, x1, v, x3, d_hat, d3_hat) * self.inv_gain;
+        // the sign of φ/g is the sign of φ (an underflow to ∓0 gives u = ∓0 either way)
+        (phi_g, (ps - phi_g.sgn1() * x3).max(self.eps * ps))
+    }
+
+    /// One run's heads for both signs of φ, [Ps − x3, Ps + x3] floored as in `control`, for
+    /// starting the roots before φ is known.
+    #[inline(always)]
+    pub fn heads(&self, x3: f64, ps: f64) -> V<2> {
+        V([ps - x3, ps + x3]).max(V::splat(self.eps.0[0] * ps))
     }
 
     #[inline(always)]

@@ -9,7 +9,7 @@ use crate::config::{
     ServoConfig, Sim, Structure, SupplyModel,
 };
 use crate::implicit::{OdeSystem, Options, Sdirk};
-use crate::lanes::V;
+use crate::lanes::{self, V};
 use crate::metrics::{Accum, METRICS};
 use crate::rng::Rng;
 use crate::signals::{self, SineGen};
@@ -52,9 +52,9 @@ pub struct Ctl<const L: usize> {
     pub v_hat: V<L>,
     pub d_hat: V<L>,
     pub d3_hat: V<L>,
-    /// u = phi_g · inv for backstepping (`Law::control`); phi_g = u, inv = 1 otherwise.
+    /// u = phi_g / √head for backstepping (`Law::control`); phi_g = u, head = 1 otherwise.
     pub phi_g: V<L>,
-    pub inv: V<L>,
+    pub head: V<L>,
 }
 
 /// Outputs of one right-hand-side evaluation, recorded at grid points.
@@ -66,6 +66,10 @@ pub struct Aux<const L: usize> {
     pub xv: V<L>,
     pub ps: V<L>,
     pub qs: V<L>,
+    /// ẋ3 = x3_rest + x3_flow (the valve's flow term, the last to be ready): RK4 adds them
+    /// to the stage state one at a time, so a stage waits on one operation after the flow
+    pub x3_rest: V<L>,
+    pub x3_flow: V<L>,
 }
 
 /// Exogenous signals at one stage time.
@@ -159,6 +163,8 @@ struct Flags {
     lag: bool,
     sat: bool,
     fdist: bool,
+    /// a control period: the law is held between samples
+    sampled: bool,
 }
 
 impl Flags {
@@ -173,6 +179,7 @@ impl Flags {
         lag: false,
         sat: false,
         fdist: false,
+        sampled: false,
     };
 }
 
@@ -208,7 +215,7 @@ impl<const L: usize> OdeSystem for ImplicitLoop<'_, L> {
     fn rhs(&mut self, t: f64, left: bool, x: &[f64], dx: &mut [f64]) {
         self.scatter(x);
         let sig = self.g.sig_exact(t, &self.x);
-        self.g.rhs::<false>(
+        self.g.rhs::<false, true>(
             t,
             left,
             &self.x,
@@ -220,6 +227,26 @@ impl<const L: usize> OdeSystem for ImplicitLoop<'_, L> {
         for (k, &j) in self.idx[..self.n].iter().enumerate() {
             dx[k * L..(k + 1) * L].copy_from_slice(&self.dx[j].0);
         }
+    }
+}
+
+/// A stage's state x + c·k. The pressure's slope is added as its two terms (`Aux::x3_flow`),
+/// the flow last, so the stage waits on one operation after the flow.
+#[inline(always)]
+fn stage_state<const L: usize>(
+    tmp: &mut X<L>,
+    x: &X<L>,
+    act: &[usize],
+    c: V<L>,
+    k: &X<L>,
+    a: &Aux<L>,
+) {
+    for &j in act {
+        tmp[j] = if j == ix::X3 {
+            a.x3_flow.mul_add(c, a.x3_rest.mul_add(c, x[j]))
+        } else {
+            k[j].mul_add(c, x[j])
+        };
     }
 }
 
@@ -335,6 +362,7 @@ impl<const L: usize> Group<L> {
             lag: lag_on,
             sat: sat_on,
             fdist: fdist_on,
+            sampled: cfgs[0].sim.control_steps() > 0,
         };
         Self {
             reference: Reference::gather(cfgs.map(|c| &c.reference)),
@@ -536,8 +564,8 @@ impl<const L: usize> Group<L> {
                 } else {
                     (zero, zero)
                 };
-                let (phi_g, inv) = k.law.control(r, y, v, x3, d_hat, d3_hat, ps_c);
-                let u = phi_g * inv;
+                let (phi_g, head) = k.law.control(r, y, v, x3, d_hat, d3_hat, ps_c);
+                let u = phi_g * (1.0 / head.sqrt());
                 if f.dob2 {
                     let xv_c = m.kv * u.sat(self.plant.u_max);
                     let ql = k.cdw_m * xv_c * ((ps_c - xv_c.sgn1() * x3) * k.inv_rho_m).ssqrt();
@@ -551,7 +579,7 @@ impl<const L: usize> Group<L> {
                     d_hat,
                     d3_hat,
                     phi_g,
-                    inv,
+                    head,
                 }
             }
             ControllerKind::Pid => {
@@ -566,7 +594,7 @@ impl<const L: usize> Group<L> {
                     d_hat: zero,
                     d3_hat: zero,
                     phi_g: u,
-                    inv: V::splat(1.0),
+                    head: V::splat(1.0),
                 }
             }
             ControllerKind::None => {
@@ -577,15 +605,27 @@ impl<const L: usize> Group<L> {
                     d_hat: zero,
                     d3_hat: zero,
                     phi_g: u,
-                    inv: V::splat(1.0),
+                    head: V::splat(1.0),
                 }
             }
         }
     }
 
-    /// Closed-loop derivatives. `held` is Some(u) when the controller is sampled (ZOH).
+    /// The supply pressure: Ps, or with the pump the state p1 or its algebraic value.
     #[inline(always)]
-    fn rhs<const FAST: bool>(
+    fn supply(&self, pump: bool, q_pump: V<L>, xv: V<L>, x: &X<L>) -> V<L> {
+        if !pump {
+            self.plant.ps
+        } else {
+            let alg = servo::supply_pressure(&self.plant, self.pump.c2, q_pump, xv, x[ix::X3]);
+            V::select_pos(self.pump.vs, x[ix::PS], alg)
+        }
+    }
+
+    /// Closed-loop derivatives. `held` is Some(u) when the controller is sampled (ZOH); with
+    /// `AUX` false only ẋ3's two terms of the returned `Aux` are filled in.
+    #[inline(always)]
+    fn rhs<const FAST: bool, const AUX: bool>(
         &self,
         t: f64,
         left: bool,
@@ -596,6 +636,8 @@ impl<const L: usize> Group<L> {
         dx: &mut X<L>,
     ) -> Aux<L> {
         let f = self.fl::<FAST>();
+        // known at compile time on the fast path: the law's u is then needed only for the record
+        let held = if f.sampled { held } else { None };
         let p = &self.plant;
         let k = &self.k;
         let zero = V::splat(0.0);
@@ -606,14 +648,6 @@ impl<const L: usize> Group<L> {
         } else {
             zero
         };
-        let ps_of = |xv: V<L>| -> V<L> {
-            if !pump {
-                p.ps
-            } else {
-                let alg = servo::supply_pressure(p, self.pump.c2, q_pump, xv, x3);
-                V::select_pos(self.pump.vs, x[ix::PS], alg)
-            }
-        };
         let xv_state = x[ix::XV];
         let ctl = match held {
             Some(c) => *c,
@@ -621,7 +655,7 @@ impl<const L: usize> Group<L> {
                 // the measured supply uses the spool state (with no lag the algebraic p1 would
                 // need xv, which needs u)
                 let ps_meas = if f.supply_measured {
-                    ps_of(xv_state)
+                    self.supply(pump, q_pump, xv_state, x)
                 } else {
                     zero
                 };
@@ -646,43 +680,62 @@ impl<const L: usize> Group<L> {
         } else {
             xv_cmd
         };
-        let ps = ps_of(xv);
+        let ps = self.supply(pump, q_pump, xv, x);
         let x2 = x[ix::X2];
         dx[ix::X1] = x2;
         dx[ix::X2] = (p.ap * x3 - p.k * x[ix::X1] - p.b * x2 - sig.d) * k.inv_mp;
-        let sgn_of = |dir: V<L>| dir.sgn1();
-        let roots = |dir: V<L>| {
-            if pump || L > 1 {
-                ((ps - sgn_of(dir) * x3) * k.inv_rho_p).ssqrt()
-            } else {
-                // one run: both directions' roots at once, before u is known
-                let r = (V([(ps - x3).0[0], (ps + x3).0[0]]) * k.inv_rho_p.0[0]).ssqrt();
-                V::select_pos(sgn_of(dir), V::splat(r.0[0]), V::splat(r.0[1]))
-            }
-        };
-        // the flow term c4·Cd·w·xv·√(head/ρ) (SPEC §1), multiplied in the order that
-        // leaves the law's division for last: it ends the loop's longest chain of dependent
-        // operations
-        let general = || {
-            // without spool lag sgn(xv) = sgn(u), known a few operations earlier
-            let dir = if f.lag || pump { xv } else { ctl.u };
-            (k.c4p * k.cdw_p) * xv * roots(dir)
-        };
         let backstepping = matches!(
             f.kind,
             ControllerKind::BacksteppingDob | ControllerKind::Backstepping
         );
-        let flow = if backstepping && held.is_none() && !pump {
-            let q = ((k.c4_cdw_kv * ctl.phi_g) * roots(ctl.phi_g)) * ctl.inv;
+        let direct = backstepping && held.is_none() && !pump;
+        // the flow term c4·Cd·w·xv·ssqrt(head/ρ) (SPEC §1) from the spool position; computed
+        // only where it is used (no closure: one left out of line makes the compiler keep
+        // every field of the law's output)
+        let general = if !direct || f.lag || f.sat {
+            // without spool lag sgn(xv) = sgn(u), known a few operations earlier
+            let dir = if f.lag || pump { xv } else { ctl.u };
+            let root = if pump || L > 1 {
+                ((ps - dir.sgn1() * x3) * k.inv_rho_p).ssqrt()
+            } else {
+                // one run: both directions' roots at once, before u is known
+                let r = (V([(ps - x3).0[0], (ps + x3).0[0]]) * k.inv_rho_p.0[0]).ssqrt();
+                V::select_pos(dir.sgn1(), V::splat(r.0[0]), V::splat(r.0[1]))
+            };
+            (k.c4p * k.cdw_p) * xv * root
+        } else {
+            zero
+        };
+        let flow = if direct {
+            // c4·Cd·w·kv · φ/g · ssqrt(head_valve/ρ) / √head_law
+            //   = (c4·Cd·w·kv · φ/g / head_law · sgn h) · √|h|,  h = head_valve/ρ · head_law:
+            // one root and one division, both started as soon as x3 is known, and the root
+            // is the last operation but one
+            let kp = k.c4_cdw_kv * ctl.phi_g;
+            let q = if L == 1 && !f.supply_measured {
+                // one run: both signs at once, before φ is known; lane for lane the operations
+                // below, so one run equals its batch row bit for bit
+                let (x, ps1) = (x3.0[0], ps.0[0]);
+                let hl = k.law.heads(x, self.model.ps.0[0]);
+                let h = (V([ps1 - x, ps1 + x]) * k.inv_rho_p.0[0]) * hl;
+                let c = lanes::mul_sgn_pair(V::splat(kp.0[0]) * lanes::recip_pair(hl), h);
+                let q2 = c * lanes::sqrt_abs_pair(h);
+                V::select_pos(ctl.phi_g.sgn1(), V::splat(q2.0[0]), V::splat(q2.0[1]))
+            } else {
+                let hl = ctl.head;
+                let h = ((ps - ctl.phi_g.sgn1() * x3) * k.inv_rho_p) * hl;
+                (kp * (1.0 / hl)).mul_sgn(h) * h.abs().sqrt()
+            };
             if f.lag || f.sat {
-                V::select_pos(k.direct, q, general())
+                V::select_pos(k.direct, q, general)
             } else {
                 q
             }
         } else {
-            general()
+            general
         };
-        dx[ix::X3] = k.c4p * (-p.ap * x2 - p.ctl * x3 - sig.qd) + flow;
+        let x3_rest = k.c4p * (-p.ap * x2 - p.ctl * x3 - sig.qd);
+        dx[ix::X3] = x3_rest + flow;
         let qs = if pump {
             let qs = k.cdw_p * xv.abs() * ((ps - xv.sgn1() * x3).max(zero) * k.inv_rho_p).sqrt();
             dx[ix::PS] = k.vs_ratio * (q_pump - self.pump.c2 * x[ix::PS] - qs);
@@ -690,6 +743,15 @@ impl<const L: usize> Group<L> {
         } else {
             zero
         };
+        if !AUX {
+            // between grid points only ẋ3's terms are used; the compiler does not drop the
+            // rest of a wide Aux by itself (the law's u would cost a root and a division)
+            return Aux {
+                x3_rest,
+                x3_flow: flow,
+                ..Aux::default()
+            };
+        }
         Aux {
             ctl: Ctl { u: u_s, ..ctl },
             refs: sig.refs,
@@ -697,6 +759,8 @@ impl<const L: usize> Group<L> {
             xv,
             ps,
             qs,
+            x3_rest,
+            x3_flow: flow,
         }
     }
 
@@ -789,12 +853,13 @@ impl<const L: usize> Group<L> {
     ) -> [Outcome; L] {
         #[cfg(target_arch = "x86_64")]
         {
-            if L >= 8 && std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has AVX-512F, checked just above.
+            let fma = std::is_x86_feature_detected!("fma");
+            if L >= 8 && fma && std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
                 return unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) };
             }
-            if std::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2, checked just above.
+            if fma && std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 and FMA, checked just above.
                 return unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) };
             }
         }
@@ -802,14 +867,16 @@ impl<const L: usize> Group<L> {
     }
 
     simd_variant!(
-        /// The same loop compiled for AVX2 (no FMA: results stay bit-identical to the SSE2 build).
+        /// The same loop compiled for AVX2 and FMA. Only `mul_add` fuses (the compiler never
+        /// contracts), and it rounds once on every build: results stay bit-identical to the
+        /// baseline build.
         run_avx2,
-        "avx2"
+        "avx2,fma"
     );
     simd_variant!(
-        /// Wide lanes on AVX-512 (again without FMA, so the numbers do not change).
+        /// Wide lanes on AVX-512 (FMA as in `run_avx2`).
         run_avx512,
-        "avx512f"
+        "avx512f,fma"
     );
 
     #[inline(always)]
@@ -938,7 +1005,7 @@ impl<const L: usize> Group<L> {
             } else {
                 None
             };
-            let aux = self.rhs::<FAST>(t, false, &x, &s0, noise, sampled, &mut k1);
+            let aux = self.rhs::<FAST, true>(t, false, &x, &s0, noise, sampled, &mut k1);
             // record the grid point; v·0 is NaN exactly when v is not finite, so one sum of
             // such products tests every watched value at once
             let z0 = V::splat(0.0);
@@ -1055,31 +1122,34 @@ impl<const L: usize> Group<L> {
                     let t1 = (i + 1) as f64 * dt;
                     let th = t + 0.5 * h;
                     let sh = self.sig::<FAST>(&exo, th, At::Half, &x);
-                    for &j in act {
-                        tmp[j] = x[j] + (0.5 * h) * k1[j];
-                    }
+                    // fused: the stage sums are on the loop's critical path
+                    let hh = V::splat(0.5 * h);
+                    stage_state(&mut tmp, &x, act, hh, &k1, &aux);
                     let sh = if f.filtered {
                         self.sig::<FAST>(&exo, th, At::Half, &tmp)
                     } else {
                         sh
                     };
-                    self.rhs::<FAST>(th, false, &tmp, &sh, noise, sampled, &mut k2);
-                    for &j in act {
-                        tmp[j] = x[j] + (0.5 * h) * k2[j];
-                    }
+                    let a2 = self.rhs::<FAST, false>(th, false, &tmp, &sh, noise, sampled, &mut k2);
+                    stage_state(&mut tmp, &x, act, hh, &k2, &a2);
                     let sh = if f.filtered {
                         self.sig::<FAST>(&exo, th, At::Half, &tmp)
                     } else {
                         sh
                     };
-                    self.rhs::<FAST>(th, false, &tmp, &sh, noise, sampled, &mut k3);
-                    for &j in act {
-                        tmp[j] = x[j] + h * k3[j];
-                    }
+                    let a3 = self.rhs::<FAST, false>(th, false, &tmp, &sh, noise, sampled, &mut k3);
+                    stage_state(&mut tmp, &x, act, V::splat(h), &k3, &a3);
                     let s1 = self.sig::<FAST>(&exo, t1, At::End, &tmp);
-                    self.rhs::<FAST>(t1, true, &tmp, &s1, noise, sampled, &mut k4);
+                    let a4 = self.rhs::<FAST, false>(t1, true, &tmp, &s1, noise, sampled, &mut k4);
+                    let (two, w) = (V::splat(2.0), V::splat(h / 6.0));
                     for &j in act {
-                        x[j] = x[j] + (h / 6.0) * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+                        let s = k3[j].mul_add(two, k2[j].mul_add(two, k1[j]));
+                        let s = if j == ix::X3 {
+                            (s + a4.x3_rest) + a4.x3_flow
+                        } else {
+                            s + k4[j]
+                        };
+                        x[j] = s.mul_add(w, x[j]);
                     }
                 }
             }

@@ -13,7 +13,11 @@ fn mask(c: bool) -> u64 {
     (c as u64).wrapping_neg()
 }
 
+/// Cache-line aligned: a 16-lane value is two AVX-512 registers, and spilled or stored at an
+/// 8-byte boundary half its loads and stores would split a line (10–15 % of the batch loop's
+/// time, varying with the stack layout of unrelated code).
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(align(64))]
 pub struct V<const L: usize>(pub [f64; L]);
 
 impl<const L: usize> Default for V<L> {
@@ -175,3 +179,87 @@ mod tests {
         assert_eq!(V([-4.0, 4.0]).ssqrt().0, [-2.0, 2.0]);
     }
 }
+
+impl<const L: usize> V<L> {
+    /// self·a + b rounded once (an FMA instruction where the build has one, else libm's fma:
+    /// the same result on every build).
+    #[inline(always)]
+    pub fn mul_add(self, a: Self, b: Self) -> Self {
+        let mut r = self.0;
+        for i in 0..L {
+            r[i] = r[i].mul_add(a.0[i], b.0[i]);
+        }
+        Self(r)
+    }
+    /// self·sgn(s) with sgn(±0) = +1, as a sign flip.
+    #[inline(always)]
+    pub fn mul_sgn(self, s: Self) -> Self {
+        self.zip(s, |a, b| {
+            f64::from_bits(a.to_bits() ^ (mask(b < 0.0) & SIGN))
+        })
+    }
+}
+
+/// One run's pairs (the two signs of a flow, evaluated before the sign is known) in single SSE2
+/// instructions: the loop of one run waits on these, the divider takes a pair as fast as one,
+/// and left to itself the compiler splits a `V<2>` into scalars and selects through integer
+/// registers. Lane for lane the same IEEE operations as the `V<L>` ones.
+#[cfg(target_arch = "x86_64")]
+mod pair {
+    use super::{SIGN, V};
+    use core::arch::x86_64::*;
+
+    // SAFETY (every block below): SSE2 is part of every x86_64 target.
+    #[inline(always)]
+    fn load(a: V<2>) -> __m128d {
+        unsafe { _mm_set_pd(a.0[1], a.0[0]) }
+    }
+    #[inline(always)]
+    fn store(r: __m128d) -> V<2> {
+        unsafe { V([_mm_cvtsd_f64(r), _mm_cvtsd_f64(_mm_unpackhi_pd(r, r))]) }
+    }
+    /// √|a|
+    #[inline(always)]
+    pub fn sqrt_abs(a: V<2>) -> V<2> {
+        unsafe {
+            store(_mm_sqrt_pd(_mm_andnot_pd(
+                _mm_set1_pd(f64::from_bits(SIGN)),
+                load(a),
+            )))
+        }
+    }
+    #[inline(always)]
+    pub fn recip(a: V<2>) -> V<2> {
+        unsafe { store(_mm_div_pd(_mm_set1_pd(1.0), load(a))) }
+    }
+    /// a·sgn(s), sgn(±0) = +1
+    #[inline(always)]
+    pub fn mul_sgn(a: V<2>, s: V<2>) -> V<2> {
+        unsafe {
+            let neg = _mm_cmplt_pd(load(s), _mm_setzero_pd());
+            store(_mm_xor_pd(
+                load(a),
+                _mm_and_pd(neg, _mm_set1_pd(f64::from_bits(SIGN))),
+            ))
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod pair {
+    use super::V;
+    #[inline(always)]
+    pub fn sqrt_abs(a: V<2>) -> V<2> {
+        a.abs().sqrt()
+    }
+    #[inline(always)]
+    pub fn recip(a: V<2>) -> V<2> {
+        1.0 / a
+    }
+    #[inline(always)]
+    pub fn mul_sgn(a: V<2>, s: V<2>) -> V<2> {
+        a.mul_sgn(s)
+    }
+}
+
+pub use pair::{mul_sgn as mul_sgn_pair, recip as recip_pair, sqrt_abs as sqrt_abs_pair};

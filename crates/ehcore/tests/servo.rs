@@ -28,41 +28,38 @@ fn dob_beats_plain_backstepping_on_paper() {
 
 #[test]
 fn lanes_equal_single_runs() {
+    // 20 runs step as a 16-lane group and a padded one; each run alone steps as one lane,
+    // with its own code path for the valve flow: every row must equal its single run bit for
+    // bit (φ changes sign through the sine, so both of the single run's branches are taken)
     use ehcore::batch::{run_batch, Overrides};
     use std::sync::atomic::{AtomicBool, AtomicUsize};
     let mut c = ServoConfig::paper();
     c.sim.t_end = 0.05;
     c.sim.t_skip = 0.0;
-    c.noise.position_std = 1e-7;
-    let n = 6;
+    let n = 20;
+    let m = |i: usize| 8.0 + 0.25 * i as f64;
     let ov = Overrides {
         keys: vec!["plant.m".into()],
-        values: (0..n).map(|i| 8.0 + i as f64).collect(),
+        values: (0..n).map(m).collect(),
         n,
         first: 0,
     };
     let b = run_batch(&c, &ov, true, &AtomicBool::new(false), &AtomicUsize::new(0)).unwrap();
+    let (nm, nt) = (METRICS.len(), b.traj.len() / n);
     for i in 0..n {
         let mut ci = c.clone();
-        ci.plant.m = 8.0 + i as f64;
-        let single = run_batch(
-            &ci,
-            &Overrides {
-                keys: vec![],
-                values: vec![],
-                n: 1,
-                first: 0,
-            },
-            true,
-            &AtomicBool::new(false),
-            &AtomicUsize::new(0),
+        ci.plant.m = m(i);
+        let s = run_single(&ci).unwrap();
+        assert_eq!(
+            s.metrics,
+            b.metrics[i * nm..(i + 1) * nm].to_vec(),
+            "metrics of run {i}"
         );
-        // seeds come from (seed, run index): run i alone is run 0, so compare noise-free signals only via metrics of run 0
-        if i == 0 {
-            let s = single.unwrap();
-            assert_eq!(s.metrics, b.metrics[..METRICS.len()].to_vec(), "metrics");
-            assert_eq!(s.traj, b.traj[..s.traj.len()].to_vec());
-        }
+        assert_eq!(
+            s.traj,
+            b.traj[i * nt..(i + 1) * nt].to_vec(),
+            "signals of run {i}"
+        );
     }
 }
 
