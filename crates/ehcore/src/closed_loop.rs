@@ -230,6 +230,23 @@ impl<const L: usize> OdeSystem for ImplicitLoop<'_, L> {
     }
 }
 
+/// The valve's flow term under the law's u = φ/g/√head_law, c·φ/g·ssqrt(head_valve/ρ)/√head_law,
+/// as (c·φ/g/head_law·sgn h)·√|h| with h = head_valve/ρ·head_law (one root, one division, both
+/// started as soon as x3 is known). `kp` = c·φ/g; `dir` is φ/g, whose sign picks the head as
+/// the law's does.
+#[inline(always)]
+fn law_flow<const L: usize>(
+    kp: V<L>,
+    dir: V<L>,
+    ps: V<L>,
+    x3: V<L>,
+    inv_rho: V<L>,
+    head_law: V<L>,
+) -> V<L> {
+    let h = ((ps - dir.sgn1() * x3) * inv_rho) * head_law;
+    (kp * (1.0 / head_law)).mul_sgn(h) * h.abs().sqrt()
+}
+
 /// A stage's state x + c·k. The pressure's slope is added as its two terms (`Aux::x3_flow`),
 /// the flow last, so the stage waits on one operation after the flow.
 #[inline(always)]
@@ -722,9 +739,7 @@ impl<const L: usize> Group<L> {
                 let q2 = c * lanes::sqrt_abs_pair(h);
                 V::select_pos(ctl.phi_g.sgn1(), V::splat(q2.0[0]), V::splat(q2.0[1]))
             } else {
-                let hl = ctl.head;
-                let h = ((ps - ctl.phi_g.sgn1() * x3) * k.inv_rho_p) * hl;
-                (kp * (1.0 / hl)).mul_sgn(h) * h.abs().sqrt()
+                law_flow(kp, ctl.phi_g, ps, x3, k.inv_rho_p, ctl.head)
             };
             if f.lag || f.sat {
                 V::select_pos(k.direct, q, general)
@@ -1159,5 +1174,42 @@ impl<const L: usize> Group<L> {
             acc.write(l, dt, out[l], m);
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fused flow equals the textbook c·φ/g·ssqrt(head_valve/ρ)/√head_law to rounding, for
+    /// both signs of φ, for a floored law head, and past the valve's reversal (|x3| > Ps).
+    #[test]
+    fn law_flow_is_the_textbook_flow() {
+        let (ps, rho, c) = (7e6, 850.0, 3.7e3);
+        let floor = 0.01 * ps;
+        let mut worst = 0.0f64;
+        for i in 0..=400 {
+            let x3 = -1.2 * ps + 2.4 * ps * i as f64 / 400.0;
+            for phi_g in [2.5e-3, -2.5e-3, 1e-9, -7.0] {
+                let s = if phi_g < 0.0 { -1.0 } else { 1.0 };
+                let head_law = (ps - s * x3).max(floor);
+                let hv = (ps - s * x3) / rho;
+                let textbook = c * phi_g * hv.signum() * hv.abs().sqrt() / head_law.sqrt();
+                let fused = law_flow(
+                    V([c * phi_g]),
+                    V([phi_g]),
+                    V([ps]),
+                    V([x3]),
+                    V([1.0 / rho]),
+                    V([head_law]),
+                )
+                .0[0];
+                let scale = (c * phi_g).abs() * (2.2 * ps / rho).sqrt() / floor.sqrt();
+                worst = worst.max((fused - textbook).abs() / scale);
+                assert_eq!(fused == 0.0, textbook == 0.0, "x3 {x3}, φ/g {phi_g}");
+                assert!(fused.signum() == textbook.signum() || textbook == 0.0);
+            }
+        }
+        assert!(worst < 4e-16, "largest error {worst:e} of the flow's scale");
     }
 }
