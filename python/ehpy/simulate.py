@@ -15,6 +15,7 @@ from .scenario import Scenario
 
 SERVO_SIGNALS: Sequence[str] = tuple(_core.SERVO_SIGNALS)
 SERVO_METRICS: Sequence[str] = tuple(_core.SERVO_METRICS)
+_SERVO_KEYS = frozenset(_core.SERVO_NUMERIC_KEYS)
 
 
 def _available_bytes() -> float:
@@ -183,7 +184,7 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         from . import circuit
         allowed = set(circuit.batch_keys(sc.resolved))
     else:
-        allowed = set(_core.SERVO_NUMERIC_KEYS)
+        allowed = _SERVO_KEYS
     cols = []
     n = None
     for k in keys:
