@@ -3,7 +3,7 @@
 
 mod circuit;
 
-use ehcore::batch::{batch_bytes, run_batch, BatchError, Overrides};
+use ehcore::batch::{batch_bytes, run_batch, run_batch_serial, BatchError, Overrides};
 use ehcore::closed_loop::SIGNALS;
 use ehcore::config::{Method, ServoConfig};
 use ehcore::metrics::METRICS;
@@ -86,6 +86,10 @@ pub(crate) fn pool(threads: Option<usize>) -> PyResult<Arc<rayon::ThreadPool>> {
 /// Work below this many (weighted) steps runs on the calling thread: it ends well within the
 /// second Ctrl-C is allowed, and a thread hand-off would cost more than a short run.
 pub(crate) const INLINE_STEPS: f64 = 2e6;
+
+/// A batch below this many (weighted) run-steps, about a millisecond of work, runs on one
+/// thread whatever the pool size: waking a second worker would take as long.
+const SERIAL_STEPS: f64 = 1e5;
 
 /// Runs `work` on a scoped thread with the GIL released. The calling thread wakes every 40 ms to
 /// check for Ctrl-C (and report progress): a signal sets the cancel flag the work polls.
@@ -192,14 +196,18 @@ fn simulate_servo_batch<'py>(
     } else {
         1.0
     };
-    let inline = n == 1 && base.sim.n_steps() as f64 * weight <= INLINE_STEPS;
+    // short work runs on the calling thread: a thread hand-off costs 0.1–1 ms here (a worker's
+    // idle CPU has to wake), more than a short batch takes on one core
+    let work = n as f64 * base.sim.n_steps() as f64 * weight;
+    let serial = n == 1 || pool.current_num_threads() == 1 || work <= SERIAL_STEPS;
+    let inline = serial && work <= INLINE_STEPS;
     let result = run_detached(
         py,
         progress.as_ref().map(|p| p.clone_ref(py)),
         inline,
         |cancel, done| {
-            if inline {
-                run_batch(&base, &ov, keep, cancel, done)
+            if serial {
+                run_batch_serial(&base, &ov, keep, cancel, done)
             } else {
                 pool.install(|| run_batch(&base, &ov, keep, cancel, done))
             }

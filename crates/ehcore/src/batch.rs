@@ -93,6 +93,29 @@ pub fn run_batch(
     cancel: &AtomicBool,
     done: &AtomicUsize,
 ) -> Result<BatchOut, BatchError> {
+    run_batch_on(base, ov, keep, cancel, done, true)
+}
+
+/// `run_batch` on the calling thread alone, with no rayon task: for short batches, where
+/// handing work to a pool (waking its threads) would cost more than the runs. Same results.
+pub fn run_batch_serial(
+    base: &ServoConfig,
+    ov: &Overrides,
+    keep: bool,
+    cancel: &AtomicBool,
+    done: &AtomicUsize,
+) -> Result<BatchOut, BatchError> {
+    run_batch_on(base, ov, keep, cancel, done, false)
+}
+
+fn run_batch_on(
+    base: &ServoConfig,
+    ov: &Overrides,
+    keep: bool,
+    cancel: &AtomicBool,
+    done: &AtomicUsize,
+    parallel: bool,
+) -> Result<BatchOut, BatchError> {
     base.validate().map_err(BatchError::Invalid)?;
     let n = ov.n;
     if ov.values.len() != n * ov.keys.len() {
@@ -191,9 +214,17 @@ pub fn run_batch(
         }
         done.fetch_add(runs.iter().filter(|&&r| r < n).count(), Ordering::Relaxed);
     };
-    if groups == 1 {
+    if groups == 1 || !parallel {
         // one group: no task to hand to the pool (waking a worker costs more than a short run)
-        work(0, &mut metrics, &mut traj);
+        let tn = if keep { lanes * per_run_traj } else { 0 };
+        for (g, m) in metrics.chunks_mut(lanes * nm).enumerate() {
+            let t = if keep {
+                &mut traj[g * tn..(g + 1) * tn]
+            } else {
+                &mut []
+            };
+            work(g, m, t);
+        }
     } else if keep {
         metrics
             .par_chunks_mut(lanes * nm)

@@ -97,8 +97,17 @@ fn batch_is_bit_identical_across_threads_and_keeps_failed_rows() {
         })
     };
     let (a, b) = (run(1), run(2));
+    let serial = ehcore::batch::run_batch_serial(
+        &c,
+        &ov,
+        false,
+        &AtomicBool::new(false),
+        &AtomicUsize::new(0),
+    )
+    .unwrap();
     let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&a.metrics), bits(&b.metrics));
+    assert_eq!(bits(&a.metrics), bits(&serial.metrics));
     let nm = METRICS.len();
     let status = |i: usize| a.metrics[i * nm + 12];
     assert_eq!(status(5), 3.0);
