@@ -9,7 +9,7 @@ use crate::config::{
     ServoConfig, Sim, Structure, SupplyModel,
 };
 use crate::implicit::{OdeSystem, Options, Sdirk};
-use crate::lanes::{self, V};
+use crate::lanes::{self, Slope, V};
 use crate::metrics::{Accum, METRICS};
 use crate::rng::Rng;
 use crate::signals::{self, SineGen};
@@ -66,10 +66,8 @@ pub struct Aux<const L: usize> {
     pub xv: V<L>,
     pub ps: V<L>,
     pub qs: V<L>,
-    /// ẋ3 = x3_rest + x3_flow (the valve's flow term, the last to be ready): RK4 adds them
-    /// to the stage state one at a time, so a stage waits on one operation after the flow
-    pub x3_rest: V<L>,
-    pub x3_flow: V<L>,
+    /// ẋ3 with the valve's root apart (`Slope`): RK4 adds the root to a stage state last
+    pub dx3: Slope<L>,
 }
 
 /// Exogenous signals at one stage time.
@@ -129,6 +127,8 @@ pub struct Group<const L: usize> {
     dist_sine: bool,
     seeds: [u64; L],
     flags: Flags,
+    /// the CPU has AVX (one run's flow pair uses a permute)
+    avx: bool,
     active: [usize; NX],
     n_active: usize,
 }
@@ -232,7 +232,7 @@ impl<const L: usize> OdeSystem for ImplicitLoop<'_, L> {
 
 /// The valve's flow term under the law's u = φ/g/√head_law, c·φ/g·ssqrt(head_valve/ρ)/√head_law,
 /// as (c·φ/g/head_law·sgn h)·√|h| with h = head_valve/ρ·head_law (one root, one division, both
-/// started as soon as x3 is known). `kp` = c·φ/g; `dir` is φ/g, whose sign picks the head as
+/// started as soon as x3 is known), returned as its two factors. `kp` = c·φ/g; `dir` is φ/g, whose sign picks the head as
 /// the law's does.
 #[inline(always)]
 fn law_flow<const L: usize>(
@@ -242,13 +242,23 @@ fn law_flow<const L: usize>(
     x3: V<L>,
     inv_rho: V<L>,
     head_law: V<L>,
-) -> V<L> {
+) -> (V<L>, V<L>) {
     let h = ((ps - dir.sgn1() * x3) * inv_rho) * head_law;
-    (kp * (1.0 / head_law)).mul_sgn(h) * h.abs().sqrt()
+    ((kp * (1.0 / head_law)).mul_sgn(h), h.abs().sqrt())
 }
 
-/// A stage's state x + c·k. The pressure's slope is added as its two terms (`Aux::x3_flow`),
-/// the flow last, so the stage waits on one operation after the flow.
+fn cpu_has_avx() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A stage's state x + c·k, ẋ3's root added last (`Aux::dx3`).
 #[inline(always)]
 fn stage_state<const L: usize>(
     tmp: &mut X<L>,
@@ -260,7 +270,7 @@ fn stage_state<const L: usize>(
 ) {
     for &j in act {
         tmp[j] = if j == ix::X3 {
-            a.x3_flow.mul_add(c, a.x3_rest.mul_add(c, x[j]))
+            a.dx3.step(x[j], c)
         } else {
             k[j].mul_add(c, x[j])
         };
@@ -393,6 +403,7 @@ impl<const L: usize> Group<L> {
                 .iter()
                 .any(|c| c.noise.position_std > 0.0 || c.noise.position_bound > 0.0),
             flags,
+            avx: cpu_has_avx(),
             dist_sine: cfgs.iter().any(|c| c.disturbance.amplitude != 0.0),
             seeds: core::array::from_fn(|i| cfgs[i].seed),
             sim: cfgs[0].sim.clone(),
@@ -719,38 +730,51 @@ impl<const L: usize> Group<L> {
                 let r = (V([(ps - x3).0[0], (ps + x3).0[0]]) * k.inv_rho_p.0[0]).ssqrt();
                 V::select_pos(dir.sgn1(), V::splat(r.0[0]), V::splat(r.0[1]))
             };
-            (k.c4p * k.cdw_p) * xv * root
+            ((k.c4p * k.cdw_p) * xv, root)
         } else {
-            zero
+            (zero, zero)
         };
-        let flow = if direct {
+        let (coef, root) = if direct {
             // c4·Cd·w·kv · φ/g · ssqrt(head_valve/ρ) / √head_law
             //   = (c4·Cd·w·kv · φ/g / head_law · sgn h) · √|h|,  h = head_valve/ρ · head_law:
-            // one root and one division, both started as soon as x3 is known, and the root
-            // is the last operation but one
+            // one root and one division, both started as soon as x3 is known
             let kp = k.c4_cdw_kv * ctl.phi_g;
-            let q = if L == 1 && !f.supply_measured {
+            let (c, r) = if L == 1 && self.avx && !f.supply_measured {
                 // one run: both signs at once, before φ is known; lane for lane the operations
-                // below, so one run equals its batch row bit for bit
+                // of `law_flow`, so one run equals its batch row bit for bit
                 let (x, ps1) = (x3.0[0], ps.0[0]);
                 let hl = k.law.heads(x, self.model.ps.0[0]);
                 let h = (V([ps1 - x, ps1 + x]) * k.inv_rho_p.0[0]) * hl;
                 let c = lanes::mul_sgn_pair(V::splat(kp.0[0]) * lanes::recip_pair(hl), h);
-                let q2 = c * lanes::sqrt_abs_pair(h);
-                V::select_pos(ctl.phi_g.sgn1(), V::splat(q2.0[0]), V::splat(q2.0[1]))
+                let r = lanes::sqrt_abs_pair(h);
+                let s = ctl.phi_g.0[0];
+                // SAFETY: `avx` is set only where the CPU has AVX
+                unsafe {
+                    (
+                        V::splat(lanes::pick_pair(s, c)),
+                        V::splat(lanes::pick_pair(s, r)),
+                    )
+                }
             } else {
                 law_flow(kp, ctl.phi_g, ps, x3, k.inv_rho_p, ctl.head)
             };
             if f.lag || f.sat {
-                V::select_pos(k.direct, q, general)
+                (
+                    V::select_pos(k.direct, c, general.0),
+                    V::select_pos(k.direct, r, general.1),
+                )
             } else {
-                q
+                (c, r)
             }
         } else {
             general
         };
-        let x3_rest = k.c4p * (-p.ap * x2 - p.ctl * x3 - sig.qd);
-        dx[ix::X3] = x3_rest + flow;
+        let dx3 = Slope {
+            rest: k.c4p * (-p.ap * x2 - p.ctl * x3 - sig.qd),
+            coef,
+            root,
+        };
+        dx[ix::X3] = dx3.value();
         let qs = if pump {
             let qs = k.cdw_p * xv.abs() * ((ps - xv.sgn1() * x3).max(zero) * k.inv_rho_p).sqrt();
             dx[ix::PS] = k.vs_ratio * (q_pump - self.pump.c2 * x[ix::PS] - qs);
@@ -762,8 +786,7 @@ impl<const L: usize> Group<L> {
             // between grid points only ẋ3's terms are used; the compiler does not drop the
             // rest of a wide Aux by itself (the law's u would cost a root and a division)
             return Aux {
-                x3_rest,
-                x3_flow: flow,
+                dx3,
                 ..Aux::default()
             };
         }
@@ -774,8 +797,7 @@ impl<const L: usize> Group<L> {
             xv,
             ps,
             qs,
-            x3_rest,
-            x3_flow: flow,
+            dx3,
         }
     }
 
@@ -1159,12 +1181,15 @@ impl<const L: usize> Group<L> {
                     let (two, w) = (V::splat(2.0), V::splat(h / 6.0));
                     for &j in act {
                         let s = k3[j].mul_add(two, k2[j].mul_add(two, k1[j]));
-                        let s = if j == ix::X3 {
-                            (s + a4.x3_rest) + a4.x3_flow
+                        x[j] = if j == ix::X3 {
+                            Slope {
+                                rest: s + a4.dx3.rest,
+                                ..a4.dx3
+                            }
+                            .step(x[j], w)
                         } else {
-                            s + k4[j]
+                            (s + k4[j]).mul_add(w, x[j])
                         };
-                        x[j] = s.mul_add(w, x[j]);
                     }
                 }
             }
@@ -1195,15 +1220,15 @@ mod tests {
                 let head_law = (ps - s * x3).max(floor);
                 let hv = (ps - s * x3) / rho;
                 let textbook = c * phi_g * hv.signum() * hv.abs().sqrt() / head_law.sqrt();
-                let fused = law_flow(
+                let (coef, root) = law_flow(
                     V([c * phi_g]),
                     V([phi_g]),
                     V([ps]),
                     V([x3]),
                     V([1.0 / rho]),
                     V([head_law]),
-                )
-                .0[0];
+                );
+                let fused = coef.0[0] * root.0[0];
                 let scale = (c * phi_g).abs() * (2.2 * ps / rho).sqrt() / floor.sqrt();
                 worst = worst.max((fused - textbook).abs() / scale);
                 assert_eq!(fused == 0.0, textbook == 0.0, "x3 {x3}, φ/g {phi_g}");

@@ -200,6 +200,27 @@ impl<const L: usize> V<L> {
     }
 }
 
+/// A slope rest + coef·root whose root is the last operand to be ready (the valve's flow): a
+/// stage adds it last, so the stage waits on one fused operation after the root.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Slope<const L: usize> {
+    pub rest: V<L>,
+    pub coef: V<L>,
+    pub root: V<L>,
+}
+
+impl<const L: usize> Slope<L> {
+    #[inline(always)]
+    pub fn value(self) -> V<L> {
+        self.root.mul_add(self.coef, self.rest)
+    }
+    /// x + c·slope, the root added last.
+    #[inline(always)]
+    pub fn step(self, x: V<L>, c: V<L>) -> V<L> {
+        self.root.mul_add(self.coef * c, self.rest.mul_add(c, x))
+    }
+}
+
 /// One run's pairs (the two signs of a flow, evaluated before the sign is known) in single SSE2
 /// instructions: the loop of one run waits on these, the divider takes a pair as fast as one,
 /// and left to itself the compiler splits a `V<2>` into scalars and selects through integer
@@ -243,6 +264,23 @@ mod pair {
             ))
         }
     }
+    /// a[1] where s < 0, else a[0] (the lane `V::select_pos(s.sgn1(), ..)` picks) with one
+    /// AVX permute, whose control is ready long before `a`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX.
+    #[inline(always)]
+    pub unsafe fn pick(s: f64, a: V<2>) -> f64 {
+        // SAFETY: SSE2, and AVX by the caller's promise
+        unsafe {
+            // bit 1 of lane 0's control selects the source lane: 2 where s < 0
+            let ctl = _mm_and_si128(
+                _mm_castpd_si128(_mm_cmplt_sd(_mm_set_sd(s), _mm_setzero_pd())),
+                _mm_set_epi64x(0, 2),
+            );
+            _mm_cvtsd_f64(_mm_permutevar_pd(load(a), ctl))
+        }
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -260,6 +298,18 @@ mod pair {
     pub fn mul_sgn(a: V<2>, s: V<2>) -> V<2> {
         a.mul_sgn(s)
     }
+    /// # Safety
+    /// None needed here.
+    #[inline(always)]
+    pub unsafe fn pick(s: f64, a: V<2>) -> f64 {
+        if s < 0.0 {
+            a.0[1]
+        } else {
+            a.0[0]
+        }
+    }
 }
 
-pub use pair::{mul_sgn as mul_sgn_pair, recip as recip_pair, sqrt_abs as sqrt_abs_pair};
+pub use pair::{
+    mul_sgn as mul_sgn_pair, pick as pick_pair, recip as recip_pair, sqrt_abs as sqrt_abs_pair,
+};
