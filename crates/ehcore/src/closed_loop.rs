@@ -243,8 +243,11 @@ fn law_flow<const L: usize>(
     inv_rho: V<L>,
     head_law: V<L>,
 ) -> (V<L>, V<L>) {
-    let h = ((ps - dir.sgn1() * x3) * inv_rho) * head_law;
-    ((kp * (1.0 / head_law)).mul_sgn(h), h.abs().sqrt())
+    let hv = (ps - dir.sgn1() * x3) * inv_rho;
+    (
+        (kp * (1.0 / head_law)).mul_sgn(hv),
+        (hv.abs() * head_law).sqrt(),
+    )
 }
 
 fn cpu_has_avx() -> bool {
@@ -744,9 +747,9 @@ impl<const L: usize> Group<L> {
                 // of `law_flow`, so one run equals its batch row bit for bit
                 let (x, ps1) = (x3.0[0], ps.0[0]);
                 let hl = k.law.heads(x, self.model.ps.0[0]);
-                let h = (V([ps1 - x, ps1 + x]) * k.inv_rho_p.0[0]) * hl;
-                let c = lanes::mul_sgn_pair(V::splat(kp.0[0]) * lanes::recip_pair(hl), h);
-                let r = lanes::sqrt_abs_pair(h);
+                let hv = V([ps1 - x, ps1 + x]) * k.inv_rho_p.0[0];
+                let c = lanes::mul_sgn_pair(V::splat(kp.0[0]) * lanes::recip_pair(hl), hv);
+                let r = lanes::sqrt_abs_mul_pair(hv, hl);
                 let s = ctl.phi_g.0[0];
                 // SAFETY: `avx` is set only where the CPU has AVX
                 unsafe {

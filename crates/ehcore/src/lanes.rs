@@ -239,14 +239,12 @@ mod pair {
     fn store(r: __m128d) -> V<2> {
         unsafe { V([_mm_cvtsd_f64(r), _mm_cvtsd_f64(_mm_unpackhi_pd(r, r))]) }
     }
-    /// √|a|
+    /// √(|a|·b)
     #[inline(always)]
-    pub fn sqrt_abs(a: V<2>) -> V<2> {
+    pub fn sqrt_abs_mul(a: V<2>, b: V<2>) -> V<2> {
         unsafe {
-            store(_mm_sqrt_pd(_mm_andnot_pd(
-                _mm_set1_pd(f64::from_bits(SIGN)),
-                load(a),
-            )))
+            let abs = _mm_andnot_pd(_mm_set1_pd(f64::from_bits(SIGN)), load(a));
+            store(_mm_sqrt_pd(_mm_mul_pd(abs, load(b))))
         }
     }
     #[inline(always)]
@@ -287,8 +285,8 @@ mod pair {
 mod pair {
     use super::V;
     #[inline(always)]
-    pub fn sqrt_abs(a: V<2>) -> V<2> {
-        a.abs().sqrt()
+    pub fn sqrt_abs_mul(a: V<2>, b: V<2>) -> V<2> {
+        (a.abs() * b).sqrt()
     }
     #[inline(always)]
     pub fn recip(a: V<2>) -> V<2> {
@@ -311,5 +309,6 @@ mod pair {
 }
 
 pub use pair::{
-    mul_sgn as mul_sgn_pair, pick as pick_pair, recip as recip_pair, sqrt_abs as sqrt_abs_pair,
+    mul_sgn as mul_sgn_pair, pick as pick_pair, recip as recip_pair,
+    sqrt_abs_mul as sqrt_abs_mul_pair,
 };
