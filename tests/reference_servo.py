@@ -76,6 +76,7 @@ def paper_params(**overrides) -> dict:
         "l3": 0.0,
         "eps": 1e-3,
         "velocity": "measured",  # or "levant"
+        "u_max": math.inf,  # input limit: the valve (and DOB 2's model valve) see clip(u)
         # Levant first-order differentiator (SPEC §2)
         "levant_l": 50.0,
         "levant_lambda1": 1.5,
@@ -176,6 +177,10 @@ def valve_flow(u: float, x3: float, P: dict) -> float:
     return P["cd"] * P["w"] * xv * _ssqrt(dp / P["rho"])
 
 
+def _limit(u: float, P: dict) -> float:
+    return min(max(u, -P["u_max"]), P["u_max"])
+
+
 def _g(P: dict) -> float:
     return 4.0 * P["beta_e"] * P["cd"] * P["w"] * P["kv"] / (P["vt"] * math.sqrt(P["rho"]))
 
@@ -264,14 +269,15 @@ def levant_rhs(z0: float, z1: float, y: float, L: float, lam1: float = 1.5, lam0
 
 
 def closed_loop_rhs(t: float, s, P: dict) -> list[float]:
-    """Right-hand side of plant + observers + controller (no valve lag, no u limit, no noise)."""
+    """Right-hand side of plant + observers + controller (no valve lag, no noise; the valve sees u
+    clipped to ±u_max)."""
     x1, x2, x3, r = s[0], s[1], s[2], s[4]
     m, k, b, ap = P["m"], P["k"], P["b"], P["ap"]
     be, vt, ctl = P["beta_e"], P["vt"], P["ctl"]
     l0, l3 = P["l0"], P["l3"]
 
     c = controller(t, s, P)
-    u, v = c["u"], c["v"]
+    u, v = _limit(c["u"], P), c["v"]
     ql = valve_flow(u, x3, P)
     M = _model(P)
     d = disturbance(t, P)
@@ -311,7 +317,7 @@ def _outputs(t: np.ndarray, S: np.ndarray, P: dict) -> dict:
         "x3": S[2].copy(),
         "p": S[3].copy(),
         "r": S[4].copy(),
-        "u": res["u"],
+        "u": np.clip(res["u"], -P["u_max"], P["u_max"]),
         "v_hat": res["v"],
         "d_hat": res["d_hat"],
         "d3_hat": res["d3_hat"],

@@ -71,6 +71,27 @@ def test_measured_velocity_matches_scipy(over, ref_over):
         assert d_hat[0] == 0.0
 
 
+def test_input_limit_matches_scipy():
+    """u limited to ±6.5 (|u| reaches 7.45 unlimited): the flow switches between the law's form
+    and the spool at its limit, DOB 2's model valve too. The limit puts kinks in the right-hand
+    side, which RK4 crosses at first order, so the agreement is looser than above, and it must
+    improve as dt is halved (a different model would not converge to the reference)."""
+    over = {"plant.u_max": 6.5, "controller.l3": 400.0}
+    r, t = _ehpy(**over)
+    ref = simulate_reference(T_END, t, paper_params(u_max=6.5, l3=400.0))
+    u = np.asarray(r["u"])
+    assert np.abs(u).max() <= 6.5 and np.mean(np.abs(u) == 6.5) > 0.1
+    _compare(r, ref, x1_tol=1e-9, rel_tol=3e-6)
+    fine = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(
+        **{**BASE, **over, "sim.dt": DT / 2, "sim.save_every": 2 * SAVE_EVERY}))
+
+    def err(res, key):
+        return np.abs(np.asarray(res[key]) - ref[key]).max() / np.abs(ref[key]).max()
+
+    for key in ("x2", "x3"):
+        assert err(fine, key) < err(r, key) / 4, key
+
+
 def test_levant_paper_matches_fixed_step_reference():
     """The `paper` scenario itself (Levant velocity): same RK4 grid, controller at each stage."""
     over = {"controller.velocity": "levant"}

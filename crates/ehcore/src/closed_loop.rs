@@ -92,8 +92,11 @@ struct Derived<const L: usize> {
     c4p: V<L>,
     /// 4βe/Vt · Cd·w · kv of the plant: the flow term of ẋ3 per unit φ/g·√head.
     c4_cdw_kv: V<L>,
-    /// > 0 where the spool follows u exactly (no lag, no limit), so ẋ3 can use the law's factors.
-    direct: V<L>,
+    /// Positive where the spool follows u without lag: within the input limit ẋ3 then uses
+    /// the law's factors.
+    no_lag: V<L>,
+    /// u_max² (∞ without a limit), for |u| ≤ u_max as φ/g² ≤ u_max²·head without the root.
+    u_max2: V<L>,
     inv_mp: V<L>,
     cdw_p: V<L>,
     inv_rho_p: V<L>,
@@ -314,14 +317,8 @@ impl<const L: usize> Group<L> {
             law: Law::new(&model, &gains),
             c4p: 4.0 * plant.beta_e / plant.vt,
             c4_cdw_kv: 4.0 * plant.beta_e / plant.vt * (plant.cd * plant.w) * plant.kv,
-            direct: V(core::array::from_fn(|l| {
-                let (tau, um) = (plant.valve_tau.0[l], plant.u_max.0[l]);
-                if tau > 0.0 || um.is_finite() {
-                    -1.0
-                } else {
-                    1.0
-                }
-            })),
+            no_lag: V::select_pos(plant.valve_tau, V::splat(-1.0), V::splat(1.0)),
+            u_max2: plant.u_max * plant.u_max,
             inv_mp: 1.0 / plant.m,
             cdw_p: plant.cd * plant.w,
             inv_rho_p: 1.0 / plant.rho,
@@ -724,8 +721,21 @@ impl<const L: usize> Group<L> {
         // only where it is used (no closure: one left out of line makes the compiler keep
         // every field of the law's output)
         let general = if !direct || f.lag || f.sat {
+            let xv = if !direct {
+                xv
+            } else {
+                // the lanes that leave the law's form: the spool state where it lags, else the
+                // spool at its limit kv·u_max·sgn u (sgn u = sgn φ/g; the magnitude of u, a
+                // root and a division away, is not waited for)
+                let at_limit = (p.kv * p.u_max).mul_sgn(ctl.phi_g);
+                if f.lag {
+                    V::select_pos(p.valve_tau, xv_state, at_limit)
+                } else {
+                    at_limit
+                }
+            };
             // without spool lag sgn(xv) = sgn(u), known a few operations earlier
-            let dir = if f.lag || pump { xv } else { ctl.u };
+            let dir = if f.lag || pump || direct { xv } else { ctl.u };
             let root = if pump || L > 1 {
                 ((ps - dir.sgn1() * x3) * k.inv_rho_p).ssqrt()
             } else {
@@ -762,9 +772,15 @@ impl<const L: usize> Group<L> {
                 law_flow(kp, ctl.phi_g, ps, x3, k.inv_rho_p, ctl.head)
             };
             if f.lag || f.sat {
+                // the law's form where the spool follows u without lag and |u| ≤ u_max
+                let within = V::select_pos(
+                    k.no_lag,
+                    k.u_max2 * ctl.head - ctl.phi_g * ctl.phi_g,
+                    V::splat(-1.0),
+                );
                 (
-                    V::select_pos(k.direct, c, general.0),
-                    V::select_pos(k.direct, r, general.1),
+                    V::select_pos(within, c, general.0),
+                    V::select_pos(within, r, general.1),
                 )
             } else {
                 (c, r)
