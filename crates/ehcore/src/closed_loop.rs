@@ -152,8 +152,8 @@ struct Exo<const L: usize> {
 
 /// The structural choices the step loop branches on. `Flags::FAST` is the paper's structure
 /// (backstepping + DOB 1, Levant order 1, constant supply, no spool lag, no limit, no prefilter,
-/// no flow disturbance): the loop is compiled once more with these as constants, so the hot path
-/// carries none of the other branches.
+/// no flow disturbance): the loop is compiled once more with these as constants (`FAST` = 1,
+/// and 2 for `FAST_LIMIT`), so the hot path carries none of the other branches.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Flags {
     kind: ControllerKind,
@@ -183,6 +183,11 @@ impl Flags {
         sat: false,
         fdist: false,
         sampled: false,
+    };
+    /// The paper's structure with an input limit (a common study), compiled once more too.
+    const FAST_LIMIT: Flags = Flags {
+        sat: true,
+        ..Flags::FAST
     };
 }
 
@@ -218,7 +223,7 @@ impl<const L: usize> OdeSystem for ImplicitLoop<'_, L> {
     fn rhs(&mut self, t: f64, left: bool, x: &[f64], dx: &mut [f64]) {
         self.scatter(x);
         let sig = self.g.sig_exact(t, &self.x);
-        self.g.rhs::<false, true>(
+        self.g.rhs::<0, true>(
             t,
             left,
             &self.x,
@@ -289,7 +294,7 @@ macro_rules! simd_variant {
         $(#[$doc])*
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $feature)]
-        unsafe fn $name<const FAST: bool>(
+        unsafe fn $name<const FAST: u8>(
             &self,
             runs: [u64; L],
             traj: &mut [f64],
@@ -419,11 +424,11 @@ impl<const L: usize> Group<L> {
     }
 
     #[inline(always)]
-    fn fl<const FAST: bool>(&self) -> Flags {
-        if FAST {
-            Flags::FAST
-        } else {
-            self.flags
+    fn fl<const FAST: u8>(&self) -> Flags {
+        match FAST {
+            1 => Flags::FAST,
+            2 => Flags::FAST_LIMIT,
+            _ => self.flags,
         }
     }
 
@@ -449,7 +454,7 @@ impl<const L: usize> Group<L> {
 
     /// Exogenous signals at grid point i (`at` Grid), i + ½ (Half) or i + 1 (End).
     #[inline(always)]
-    fn sig<const FAST: bool>(&self, exo: &Exo<L>, t: f64, at: At, x: &X<L>) -> Sig<L> {
+    fn sig<const FAST: u8>(&self, exo: &Exo<L>, t: f64, at: At, x: &X<L>) -> Sig<L> {
         let f = self.fl::<FAST>();
         let pick = |g: &SineGen<L>| match at {
             At::Grid => (g.s, g.c),
@@ -547,7 +552,7 @@ impl<const L: usize> Group<L> {
     /// Controller and observers at (t, measurements, observer states); writes observer
     /// derivatives into `dx`.
     #[inline(always)]
-    fn controller<const FAST: bool>(
+    fn controller<const FAST: u8>(
         &self,
         t: f64,
         left: bool,
@@ -653,7 +658,7 @@ impl<const L: usize> Group<L> {
     /// Closed-loop derivatives. `held` is Some(u) when the controller is sampled (ZOH); with
     /// `AUX` false only ẋ3's two terms of the returned `Aux` are filled in.
     #[inline(always)]
-    fn rhs<const FAST: bool, const AUX: bool>(
+    fn rhs<const FAST: u8, const AUX: bool>(
         &self,
         t: f64,
         left: bool,
@@ -894,13 +899,15 @@ impl<const L: usize> Group<L> {
         cancel: &AtomicBool,
     ) -> [Outcome; L] {
         if self.flags == Flags::FAST {
-            self.run_on::<true>(runs, traj, metrics, cancel)
+            self.run_on::<1>(runs, traj, metrics, cancel)
+        } else if self.flags == Flags::FAST_LIMIT {
+            self.run_on::<2>(runs, traj, metrics, cancel)
         } else {
-            self.run_on::<false>(runs, traj, metrics, cancel)
+            self.run_on::<0>(runs, traj, metrics, cancel)
         }
     }
 
-    fn run_on<const FAST: bool>(
+    fn run_on<const FAST: u8>(
         &self,
         runs: [u64; L],
         traj: &mut [f64],
@@ -936,7 +943,7 @@ impl<const L: usize> Group<L> {
     );
 
     #[inline(always)]
-    fn run_inner<const FAST: bool>(
+    fn run_inner<const FAST: u8>(
         &self,
         runs: [u64; L],
         traj: &mut [f64],
@@ -967,7 +974,7 @@ impl<const L: usize> Group<L> {
         // the paper's structure integrates exactly these: a constant list lets the compiler keep
         // the state in registers
         const FAST_ACT: [usize; 6] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P];
-        let act: &[usize] = if FAST {
+        let act: &[usize] = if FAST > 0 {
             debug_assert_eq!(&self.active[..self.n_active], &FAST_ACT);
             &FAST_ACT
         } else {
