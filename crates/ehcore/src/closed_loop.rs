@@ -153,7 +153,8 @@ struct Exo<const L: usize> {
 /// The structural choices the step loop branches on. `Flags::FAST` is the paper's structure
 /// (backstepping + DOB 1, Levant order 1, constant supply, no spool lag, no limit, no prefilter,
 /// no flow disturbance): the loop is compiled once more with these as constants (`FAST` = 1,
-/// and 2 for `FAST_LIMIT`), so the hot path carries none of the other branches.
+/// and 2–4 for the variants below, see `Flags::fast`), so the hot path carries none of the
+/// other branches.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Flags {
     kind: ControllerKind,
@@ -184,11 +185,31 @@ impl Flags {
         fdist: false,
         sampled: false,
     };
-    /// The paper's structure with an input limit (a common study), compiled once more too.
+    /// The paper's structure with an input limit, spool lag, or both (common studies), each
+    /// compiled once more too.
     const FAST_LIMIT: Flags = Flags {
         sat: true,
         ..Flags::FAST
     };
+    const FAST_LAG: Flags = Flags {
+        lag: true,
+        ..Flags::FAST
+    };
+    const FAST_LAG_LIMIT: Flags = Flags {
+        lag: true,
+        sat: true,
+        ..Flags::FAST
+    };
+    /// The structure's number for `Group::run_on` (0: branches at run time).
+    fn fast(self) -> u8 {
+        match self {
+            f if f == Flags::FAST => 1,
+            f if f == Flags::FAST_LIMIT => 2,
+            f if f == Flags::FAST_LAG => 3,
+            f if f == Flags::FAST_LAG_LIMIT => 4,
+            _ => 0,
+        }
+    }
 }
 
 /// The closed loop as an ODE in the states the implicit stepper integrates; the others (the
@@ -428,6 +449,8 @@ impl<const L: usize> Group<L> {
         match FAST {
             1 => Flags::FAST,
             2 => Flags::FAST_LIMIT,
+            3 => Flags::FAST_LAG,
+            4 => Flags::FAST_LAG_LIMIT,
             _ => self.flags,
         }
     }
@@ -898,12 +921,12 @@ impl<const L: usize> Group<L> {
         metrics: &mut [f64],
         cancel: &AtomicBool,
     ) -> [Outcome; L] {
-        if self.flags == Flags::FAST {
-            self.run_on::<1>(runs, traj, metrics, cancel)
-        } else if self.flags == Flags::FAST_LIMIT {
-            self.run_on::<2>(runs, traj, metrics, cancel)
-        } else {
-            self.run_on::<0>(runs, traj, metrics, cancel)
+        match self.flags.fast() {
+            1 => self.run_on::<1>(runs, traj, metrics, cancel),
+            2 => self.run_on::<2>(runs, traj, metrics, cancel),
+            3 => self.run_on::<3>(runs, traj, metrics, cancel),
+            4 => self.run_on::<4>(runs, traj, metrics, cancel),
+            _ => self.run_on::<0>(runs, traj, metrics, cancel),
         }
     }
 
@@ -974,12 +997,13 @@ impl<const L: usize> Group<L> {
         // the paper's structure integrates exactly these: a constant list lets the compiler keep
         // the state in registers
         const FAST_ACT: [usize; 6] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P];
-        let act: &[usize] = if FAST > 0 {
-            debug_assert_eq!(&self.active[..self.n_active], &FAST_ACT);
-            &FAST_ACT
-        } else {
-            &self.active[..self.n_active]
+        const LAG_ACT: [usize; 7] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P];
+        let act: &[usize] = match FAST {
+            0 => &self.active[..self.n_active],
+            1 | 2 => &FAST_ACT,
+            _ => &LAG_ACT,
         };
+        debug_assert_eq!(&self.active[..self.n_active], act);
         let skip_from = (sim.t_skip / dt - 1e-9).ceil().max(0.0) as usize;
         let mut exo = self.exo();
         let inv_ps = 1.0 / self.plant.ps;

@@ -15,9 +15,10 @@ fn mask(c: bool) -> u64 {
 
 /// Cache-line aligned: a 16-lane value is two AVX-512 registers, and spilled or stored at an
 /// 8-byte boundary half its loads and stores would split a line (10–15 % of the batch loop's
-/// time, varying with the stack layout of unrelated code).
+/// time, varying with the stack layout of unrelated code). Not in debug builds, where every
+/// temporary lives on the stack and one-lane values eight times their size would overflow it.
 #[derive(Clone, Copy, Debug, PartialEq)]
-#[repr(align(64))]
+#[cfg_attr(not(debug_assertions), repr(align(64)))]
 pub struct V<const L: usize>(pub [f64; L]);
 
 impl<const L: usize> Default for V<L> {
