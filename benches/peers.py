@@ -352,9 +352,10 @@ def check_agreement(n_steps: int = 5000, tol: float = 1e-9) -> dict:
     return rel
 
 
-def _time(fn, max_repeat=50, budget=1.5):
+def _time(fn, max_repeat=1000, budget=1.5):
     """Best wall time of up to max_repeat calls (stops once `budget` seconds are spent): short
-    calls get many tries, so one slow call on a noisy machine does not decide the number."""
+    calls get many tries spread over the whole budget, so neither one slow call nor a burst of
+    load on a noisy machine decides the number."""
     best = math.inf
     spent = 0.0
     for _ in range(max_repeat):
