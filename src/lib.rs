@@ -3,7 +3,7 @@
 
 mod circuit;
 
-use ehcore::batch::{batch_bytes, run_batch, run_batch_serial, BatchError, Overrides};
+use ehcore::batch::{batch_bytes, run_batch, run_batch_on, BatchError, Overrides};
 use ehcore::closed_loop::SIGNALS;
 use ehcore::config::{Method, ServoConfig};
 use ehcore::metrics::METRICS;
@@ -207,7 +207,7 @@ fn simulate_servo_batch<'py>(
         inline,
         |cancel, done| {
             if serial {
-                run_batch_serial(&base, &ov, keep, cancel, done)
+                run_batch_on(&base, &ov, keep, cancel, done, false)
             } else {
                 pool.install(|| run_batch(&base, &ov, keep, cancel, done))
             }

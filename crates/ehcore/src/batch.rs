@@ -96,19 +96,10 @@ pub fn run_batch(
     run_batch_on(base, ov, keep, cancel, done, true)
 }
 
-/// `run_batch` on the calling thread alone, with no rayon task: for short batches, where
-/// handing work to a pool (waking its threads) would cost more than the runs. Same results.
-pub fn run_batch_serial(
-    base: &ServoConfig,
-    ov: &Overrides,
-    keep: bool,
-    cancel: &AtomicBool,
-    done: &AtomicUsize,
-) -> Result<BatchOut, BatchError> {
-    run_batch_on(base, ov, keep, cancel, done, false)
-}
-
-fn run_batch_on(
+/// `run_batch`, or with `parallel` false on the calling thread alone with no rayon task: for
+/// short batches, where handing work to a pool (waking its threads) would cost more than the
+/// runs. Same results either way.
+pub fn run_batch_on(
     base: &ServoConfig,
     ov: &Overrides,
     keep: bool,

@@ -200,15 +200,19 @@ impl Flags {
         sat: true,
         ..Flags::FAST
     };
+    /// The structures with a loop of their own; `FAST` = i + 1 selects `COMPILED[i]`.
+    const COMPILED: [Flags; 4] = [
+        Flags::FAST,
+        Flags::FAST_LIMIT,
+        Flags::FAST_LAG,
+        Flags::FAST_LAG_LIMIT,
+    ];
     /// The structure's number for `Group::run_on` (0: branches at run time).
     fn fast(self) -> u8 {
-        match self {
-            f if f == Flags::FAST => 1,
-            f if f == Flags::FAST_LIMIT => 2,
-            f if f == Flags::FAST_LAG => 3,
-            f if f == Flags::FAST_LAG_LIMIT => 4,
-            _ => 0,
-        }
+        Flags::COMPILED
+            .iter()
+            .position(|&f| f == self)
+            .map_or(0, |i| i as u8 + 1)
     }
 }
 
@@ -261,8 +265,8 @@ impl<const L: usize> OdeSystem for ImplicitLoop<'_, L> {
 
 /// The valve's flow term under the law's u = φ/g/√head_law, c·φ/g·ssqrt(head_valve/ρ)/√head_law,
 /// as (c·φ/g/head_law·sgn h)·√|h| with h = head_valve/ρ·head_law (one root, one division, both
-/// started as soon as x3 is known), returned as its two factors. `kp` = c·φ/g; `dir` is φ/g, whose sign picks the head as
-/// the law's does.
+/// started as soon as x3 is known), returned as its two factors. `kp` = c·φ/g; `dir` is φ/g,
+/// whose sign picks the head as the law's does.
 #[inline(always)]
 fn law_flow<const L: usize>(
     kp: V<L>,
@@ -446,12 +450,10 @@ impl<const L: usize> Group<L> {
 
     #[inline(always)]
     fn fl<const FAST: u8>(&self) -> Flags {
-        match FAST {
-            1 => Flags::FAST,
-            2 => Flags::FAST_LIMIT,
-            3 => Flags::FAST_LAG,
-            4 => Flags::FAST_LAG_LIMIT,
-            _ => self.flags,
+        if FAST == 0 {
+            self.flags
+        } else {
+            Flags::COMPILED[FAST as usize - 1]
         }
     }
 

@@ -33,6 +33,23 @@ impl<const L: usize> V<L> {
     pub fn splat(x: f64) -> Self {
         Self([x; L])
     }
+    /// self·a + b rounded once (an FMA instruction where the build has one, else libm's fma:
+    /// the same result on every build).
+    #[inline(always)]
+    pub fn mul_add(self, a: Self, b: Self) -> Self {
+        let mut r = self.0;
+        for i in 0..L {
+            r[i] = r[i].mul_add(a.0[i], b.0[i]);
+        }
+        Self(r)
+    }
+    /// self·sgn(s) with sgn(±0) = +1, as a sign flip.
+    #[inline(always)]
+    pub fn mul_sgn(self, s: Self) -> Self {
+        self.zip(s, |a, b| {
+            f64::from_bits(a.to_bits() ^ (mask(b < 0.0) & SIGN))
+        })
+    }
     #[inline(always)]
     pub fn map(self, f: impl Fn(f64) -> f64) -> Self {
         let mut r = self.0;
@@ -162,45 +179,6 @@ impl<const L: usize> AddAssign for V<L> {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn lanes_match_scalar() {
-        let a = V([1.0, -2.0, 0.0, 9.0]);
-        let b = V([3.0, 0.5, -1.0, 2.0]);
-        let c = (a * b + a / b).sqrt();
-        for i in 0..4 {
-            let s = V([a.0[i]]) * V([b.0[i]]) + V([a.0[i]]) / V([b.0[i]]);
-            assert_eq!(s.sqrt().0[0].to_bits(), c.0[i].to_bits());
-        }
-        assert_eq!(a.sgn0().0, [1.0, -1.0, 0.0, 1.0]);
-        assert_eq!(a.sgn1().0, [1.0, -1.0, 1.0, 1.0]);
-        assert_eq!(V([-4.0, 4.0]).ssqrt().0, [-2.0, 2.0]);
-    }
-}
-
-impl<const L: usize> V<L> {
-    /// self·a + b rounded once (an FMA instruction where the build has one, else libm's fma:
-    /// the same result on every build).
-    #[inline(always)]
-    pub fn mul_add(self, a: Self, b: Self) -> Self {
-        let mut r = self.0;
-        for i in 0..L {
-            r[i] = r[i].mul_add(a.0[i], b.0[i]);
-        }
-        Self(r)
-    }
-    /// self·sgn(s) with sgn(±0) = +1, as a sign flip.
-    #[inline(always)]
-    pub fn mul_sgn(self, s: Self) -> Self {
-        self.zip(s, |a, b| {
-            f64::from_bits(a.to_bits() ^ (mask(b < 0.0) & SIGN))
-        })
-    }
-}
-
 /// A slope rest + coef·root whose root is the last operand to be ready (the valve's flow): a
 /// stage adds it last, so the stage waits on one fused operation after the root.
 #[derive(Clone, Copy, Debug, Default)]
@@ -313,3 +291,22 @@ pub use pair::{
     mul_sgn as mul_sgn_pair, pick as pick_pair, recip as recip_pair,
     sqrt_abs_mul as sqrt_abs_mul_pair,
 };
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lanes_match_scalar() {
+        let a = V([1.0, -2.0, 0.0, 9.0]);
+        let b = V([3.0, 0.5, -1.0, 2.0]);
+        let c = (a * b + a / b).sqrt();
+        for i in 0..4 {
+            let s = V([a.0[i]]) * V([b.0[i]]) + V([a.0[i]]) / V([b.0[i]]);
+            assert_eq!(s.sqrt().0[0].to_bits(), c.0[i].to_bits());
+        }
+        assert_eq!(a.sgn0().0, [1.0, -1.0, 0.0, 1.0]);
+        assert_eq!(a.sgn1().0, [1.0, -1.0, 1.0, 1.0]);
+        assert_eq!(V([-4.0, 4.0]).ssqrt().0, [-2.0, 2.0]);
+    }
+}

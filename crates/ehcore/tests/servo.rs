@@ -97,12 +97,13 @@ fn batch_is_bit_identical_across_threads_and_keeps_failed_rows() {
         })
     };
     let (a, b) = (run(1), run(2));
-    let serial = ehcore::batch::run_batch_serial(
+    let serial = ehcore::batch::run_batch_on(
         &c,
         &ov,
         false,
         &AtomicBool::new(false),
         &AtomicUsize::new(0),
+        false,
     )
     .unwrap();
     let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
