@@ -53,3 +53,4 @@ numpydoc_validation_checks: set[str] = set()
 html_theme = "furo"
 html_title = f"ehpy {release}"
 html_static_path: list[str] = []
+smartquotes = False

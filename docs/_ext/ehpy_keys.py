@@ -192,10 +192,10 @@ def describe(spec: Any) -> tuple[str, str]:
             allowed += ", or inf"
     elif cls == "Text":
         default = f'"{spec.default}"'
-        allowed = " \\| ".join(f'"{c}"' for c in spec.choices)
+        allowed = " | ".join(f'"{c}"' for c in spec.choices)
     elif cls == "Bool":
         default = "true" if spec.default else "false"
-        allowed = "true \\| false"
+        allowed = "true | false"
     elif cls == "Vec":
         default = "[" + ", ".join(_g(x) for x in spec.default) + "]"
         allowed = f"{len(spec.default)} numbers"
@@ -236,22 +236,33 @@ def drift() -> list[str]:
     return problems
 
 
-def _table_rst(family: str) -> str:
-    def cell(s: str) -> str:
-        return s.replace("*", "\\*") if s else "\\ "
+def _table(family: str) -> Any:
+    """A docutils table node (built directly: the page may be MyST or reST)."""
+    from docutils import nodes
 
-    lines = [".. list-table::", "   :header-rows: 1", "   :widths: 20 10 14 16 40", "",
-             "   * - key", "     - unit", "     - default", "     - allowed", "     - meaning"]
+    def cell(text: str, literal: bool = False) -> Any:
+        para = nodes.paragraph()
+        para += nodes.literal(text, text) if literal else nodes.Text(text)
+        return nodes.entry("", para)
+
+    header = ("key", "unit", "default", "allowed", "meaning")
+    widths = (20, 10, 14, 16, 40)
+    table = nodes.table(classes=["ehpy-keys"])
+    group = nodes.tgroup(cols=len(header))
+    table += group
+    group.extend(nodes.colspec(colwidth=w) for w in widths)
+    head = nodes.thead()
+    head += nodes.row("", *(cell(h) for h in header))
+    group += head
+    body = nodes.tbody()
     for key, unit, default, allowed, meaning in rows(family):
-        lines += [f"   * - ``{key}``", f"     - {cell(unit)}", f"     - ``{default}``",
-                  f"     - {cell(allowed)}", f"     - {cell(meaning)}"]
-    return "\n".join(lines) + "\n"
+        body += nodes.row("", cell(key, True), cell(unit), cell(default, True), cell(allowed), cell(meaning))
+    group += body
+    return table
 
 
 def setup(app: Any) -> dict[str, Any]:
-    from docutils import nodes
     from docutils.parsers.rst import Directive
-    from docutils.statemachine import StringList
     from sphinx.errors import ExtensionError
 
     class KeysDirective(Directive):
@@ -261,9 +272,7 @@ def setup(app: Any) -> dict[str, Any]:
             family = self.arguments[0]
             if family not in DOC:
                 raise self.error(f"ehpy-keys: unknown family {family!r}; one of {', '.join(DOC)}")
-            node = nodes.container()
-            self.state.nested_parse(StringList(_table_rst(family).splitlines()), self.content_offset, node)
-            return node.children
+            return [_table(family)]
 
     def check(app: Any) -> None:
         problems = drift()
