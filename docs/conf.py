@@ -12,7 +12,7 @@ from pathlib import Path
 # the local extensions only; ehpy itself is imported as installed
 sys.path.insert(0, str(Path(__file__).parent / "_ext"))
 
-import ehpy  # noqa: E402
+import ehpy
 
 project = "ehpy"
 author = "The ehpy authors"

@@ -69,21 +69,21 @@ _SIGNAL = {
 DOC: dict[str, dict[str, tuple[str, str]]] = {"servo": {}, "circuit": {}}
 S = DOC["servo"]
 S.update({
-    "model": ("-", '"servo" (constant supply) or "pump-fed" (supply from the [pump] section); '
-                   '"circuit" selects the circuit keys below'),
+    "model": ("-", ('"servo" (constant supply) or "pump-fed" (supply from the [pump] section); '
+                   '"circuit" selects the circuit keys below')),
     "sim.t_end": ("s", "end time of the run"),
     "sim.dt": ("s", "integration step; every table breakpoint must be a multiple of it"),
     "sim.method": ("-", "integrator: euler, rk4 or implicit (2-stage SDIRK)"),
     "sim.save_every": ("steps", "store every n-th step (t = 0 included)"),
-    "sim.control_period": ("s", "0: continuous controller; > 0 (a multiple of dt): sampled controller "
-                                "and observers, input held between samples"),
+    "sim.control_period": ("s", ("0: continuous controller; > 0 (a multiple of dt): sampled controller "
+                                "and observers, input held between samples")),
     "sim.t_skip": ("s", "metrics are taken over t ≥ t_skip (skips the start-up transient)"),
     "sim.force": ("-", "run even when the step-size guidance finds dt unstable for the method"),
     "plant.u_max": ("V", "input limit: u is clipped to ±u_max (inf: no limit)"),
     "plant.valve_tau": ("s", "spool time constant; 0: the spool follows u at once"),
     "plant.x0": ("m, m/s, Pa", "initial state [x1, x2, x3]"),
-    "controller.kind": ("-", "backstepping-dob (the paper's), backstepping (no observers), pid, "
-                             "or none (open loop, u from controller.u)"),
+    "controller.kind": ("-", ("backstepping-dob (the paper's), backstepping (no observers), pid, "
+                             "or none (open loop, u from controller.u)")),
     "controller.k1": ("1/s", "backstepping gain of the position error z1"),
     "controller.k2": ("1/s", "backstepping gain of the velocity error z2"),
     "controller.k3": ("1/s", "backstepping gain of the pressure error z3"),
@@ -94,8 +94,8 @@ S.update({
     "controller.levant_l": ("m/s² (order 1), m/s³ (order 2)",
                             "Lipschitz constant: bound on |ÿ| (order 1) or on the jerk (order 2)"),
     "controller.eps": ("-", "floor of the valve head in the law, as a fraction of Ps"),
-    "controller.supply": ("-", "supply pressure the law uses: nominal (controller.model.ps) or "
-                               "measured (the pump pressure p1, pump-fed only)"),
+    "controller.supply": ("-", ("supply pressure the law uses: nominal (controller.model.ps) or "
+                               "measured (the pump pressure p1, pump-fed only)")),
     "controller.kp": ("V/m", "PID proportional gain"),
     "controller.ki": ("V/(m·s)", "PID integral gain"),
     "controller.kd": ("V·s/m", "PID derivative gain"),
@@ -113,8 +113,8 @@ S.update({
     "reference.duration": ("s", "smooth-step duration"),
     "reference.value": ("m", "constant reference value"),
     "reference.omega": ("rad/s", "bandwidth of the 4th-order prefilter (filtered)"),
-    "reference.table": ("s, m", "piecewise-linear table {t = [...], y = [...]} fed through the "
-                                "prefilter (filtered)"),
+    "reference.table": ("s, m", ("piecewise-linear table {t = [...], y = [...]} fed through the "
+                                "prefilter (filtered)")),
     "noise.position_std": ("m", "standard deviation of Gaussian noise on the measured position"),
     "noise.position_bound": ("m", "half-width of uniform noise on the measured position"),
     "noise.seed": ("-", "seed of the noise; run i of a batch draws from (seed, i)"),
@@ -126,8 +126,8 @@ S.update({
 })
 for k, (unit, meaning) in _PLANT.items():
     S[f"plant.{k}"] = (unit, f"{meaning} (true plant)")
-    S[f"controller.model.{k}"] = (unit, f"{meaning}, as the controller and observers assume it "
-                                        f"(default: plant.{k})")
+    S[f"controller.model.{k}"] = (unit, (f"{meaning}, as the controller and observers assume it "
+                                        f"(default: plant.{k})"))
 for section, u, what in (("disturbance", "N", "load force d(t)"),
                          ("flow_disturbance", "m³/s", "lumped flow disturbance qd(t)")):
     for k, (unit, meaning) in _SIGNAL.items():
@@ -152,8 +152,8 @@ C.update({
     "cylinder[i].ac": ("m²", "piston area"),
     "cylinder[i].v30": ("m³", "chamber volume at x = 0"),
     "cylinder[i].beta": ("Pa", "bulk modulus of the chamber oil"),
-    "cylinder[i].p3_0": ("Pa", "initial chamber pressure (with a [rod]: default the holding pressure "
-                               "g·m/(2·ac))"),
+    "cylinder[i].p3_0": ("Pa", ("initial chamber pressure (with a [rod]: default the holding pressure "
+                               "g·m/(2·ac))")),
     "cylinder[i].cd": ("-", "this cylinder's own valve discharge coefficient"),
     "cylinder[i].rho": ("kg/m³", "this cylinder's own oil density"),
     "cylinder[i].c1": ("m³/(s·Pa)", "this cylinder's own line conductance"),
