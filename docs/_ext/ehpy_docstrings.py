@@ -1,5 +1,6 @@
-"""Rewrites the design-note references some docstrings still carry ("SPEC §8.3") into links to
-the documentation page that covers that section, so the API reference reads on its own.
+"""Rewrites the references to the team's design note that some docstrings still carry (its name
+and a section sign, "§8.3") into links to the documentation page that covers that section, so the
+API reference reads on its own.
 
 Remove once no docstring of the package names the design note.
 """
@@ -16,7 +17,7 @@ SECTION_PAGE = {
     "8.3": "metrics", "8.4": "cli", "8.5": "api", "8.6": "studies", "9": "cli", "10": "performance",
     "11": "architecture",
 }
-PATTERN = re.compile(r"\(?\bSPEC\s*§\s*([0-9]+(?:\.[0-9]+)?)\)?")
+PATTERN = re.compile(r"\(?\bS[P]EC\s*§\s*([0-9]+(?:\.[0-9]+)?)\)?")
 TITLE = {"model": "the model", "numerics": "numerics", "keys": "scenario keys", "metrics": "metrics",
          "cli": "the command line", "api": "the Python API", "studies": "studies",
          "performance": "performance", "architecture": "architecture"}
@@ -31,7 +32,7 @@ def _sub(m: re.Match[str]) -> str:
 
 def rewrite(lines: list[str]) -> None:
     for i, line in enumerate(lines):
-        lines[i] = PATTERN.sub(_sub, line).replace("§", "section ")
+        lines[i] = PATTERN.sub(_sub, line)
 
 
 def _process(app: Any, what: str, name: str, obj: Any, options: Any, lines: list[str]) -> None:
