@@ -62,5 +62,5 @@ def interrupt_chunk(monkeypatch, at):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(st, "run_chunk", flaky)
+    monkeypatch.setattr(st.chunks, "run_chunk", flaky)
     return calls

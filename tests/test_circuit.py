@@ -323,7 +323,7 @@ def test_cli_bad_circuit_input_exits_2(tmp_path, capsys):
 
 
 def test_figures(tmp_path):
-    from ehpy.figures_circuit import fig5_hydcyl, fig6_hydcyl4, plot_circuit
+    from ehpy.plots.circuit import fig5_hydcyl, fig6_hydcyl4, plot_circuit
     fig5_hydcyl(_run("hydcyl"), tmp_path / "f5.png")
     fig6_hydcyl4(_run("hydcyl4"), tmp_path / "f6.png")
     plot_circuit(_run("hydrod", **{"sim.t_end": 0.02}), tmp_path / "rod.png")

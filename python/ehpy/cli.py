@@ -6,15 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
-
-
-def _parse_value(text: str) -> object:
-    import tomllib
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
 
 
 def _scenario(arg: str, sets: list[str] | None = None):  # type: ignore[no-untyped-def]
@@ -46,12 +39,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         r.save(args.out)
         print(f"wrote {args.out}")
     if args.plot:
-        if sc.model == "circuit":
-            from .figures_circuit import plot_circuit
-            plot_circuit(r, args.plot)
-        else:
-            from .plots import plot_servo
-            plot_servo(r, args.plot, title=sc.source)
+        sc.model_impl.plot(r, args.plot, title=sc.source)
         print(f"wrote {args.plot}")
     return 0 if r.status in (0, 2) else 1
 
@@ -72,7 +60,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def cmd_stability(args: argparse.Namespace) -> int:
     from .stability import check
     sc = _scenario(args.scenario, args.set)
-    if sc.model == "circuit":
+    if not sc.model_impl.has_controller:
         # no controller: the step-size guidance is all there is to check
         from .guidance import guidance_lines
         print(f"{sc.source}:")

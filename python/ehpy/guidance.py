@@ -154,20 +154,12 @@ def _as_scenario(scenario: Any) -> Any:
 
 def check(scenario: Any) -> Guidance:
     """The guidance for a scenario (a :class:`ehpy.Scenario`, a file path or a built-in name)."""
-    from . import _core
     sc = _as_scenario(scenario)
     cached = sc.__dict__.get("_guidance")
     if cached is not None:
         return cached
     sim = sc.resolved["sim"]
-    if sc.model == "circuit":
-        from . import circuit
-        try:
-            g = _core.circuit_guidance(circuit.core_args(sc.resolved))
-        except ValueError as e:
-            raise ScenarioError(sc.source, "", "", str(e)) from None
-    else:
-        g = _core.servo_guidance(*sc.core_args())
+    g = sc.model_impl.guidance(sc)
     modes = [Mode(str(n), float(mag), str(kind), float(z), None if p is None else float(p))
              for n, mag, kind, z, p in g["modes"]]
     limits = {str(k): (float(v[0]), None if v[1] is None else int(v[1])) for k, v in g["limits"].items()}

@@ -9,7 +9,7 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -56,131 +56,6 @@ def run_all(progress: bool = True) -> tuple[dict[str, Result], dict[str, Scenari
 
 def _fmt(v: float) -> str:
     return f"{v:.3e}"
-
-
-def _figures(out: Path, R: dict[str, Result], bound: float) -> dict[str, str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .figures_circuit import fig5_hydcyl, fig6_hydcyl4
-    from .plots import save
-
-    figs: dict[str, str] = {}
-
-    def put(key: str, fname: str, draw: Callable[[], Any]) -> None:
-        fig = draw()
-        save(fig, out / fname)
-        figs[key] = fname
-
-    fig5_hydcyl(R["hydcyl"], out / "fig5_hydcyl.png")
-    figs["fig5"] = "fig5_hydcyl.png"
-    fig6_hydcyl4(R["hydcyl4"], out / "fig6_hydcyl4.png")
-    figs["fig6"] = "fig6_hydcyl4.png"
-    a, b, p = R["paper_dob"], R["paper_bs"], R["paper_pid"]
-
-    def tracking() -> Any:
-        fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-        ax[0].plot(a.t, a["yd"] * 1e3, "k--", lw=1, label="reference $y_d$")
-        ax[0].plot(a.t, a["x1"] * 1e3, lw=1.2, label="with DOB")
-        ax[0].plot(b.t, b["x1"] * 1e3, lw=1, alpha=0.8, label="without DOB")
-        ax[0].set_ylabel("position [mm]")
-        ax[0].legend(loc="upper right")
-        ax[0].set_title("Position tracking, backstepping with vs without disturbance observer")
-        ax[1].plot(a.t, a["e"] * 1e6, lw=1, label="with DOB")
-        ax[1].plot(b.t, b["e"] * 1e6, lw=1, label="without DOB")
-        ax[1].plot(p.t, p["e"] * 1e6, lw=0.8, alpha=0.6, label="PID")
-        ax[1].set_ylabel("error $x_1-y_d$ [µm]")
-        ax[1].set_ylim(-1000, 1000)
-        ax[1].legend(loc="upper right")
-        for r, lab in ((a, "with DOB"), (b, "without DOB"), (p, "PID")):
-            ax[2].semilogy(r.t, np.abs(r["e"]) + 1e-12, lw=0.8, label=lab)
-        ax[2].set_ylabel("|error| [m] (log)")
-        ax[2].set_ylim(1e-9, 1e-2)
-        ax[2].axvline(T_SKIP, color="grey", ls=":", lw=1)
-        ax[2].set_xlabel("time [s]")
-        for x in ax:
-            x.grid(alpha=0.3)
-        return fig
-
-    def observers() -> Any:
-        fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-        ax[0].plot(a.t, a["d"], "k--", lw=1, label="load force d")
-        ax[0].plot(a.t, a["d_hat"], lw=1, label=r"DOB 1 estimate $\hat d$")
-        ax[0].set_ylim(-50, 400)
-        ax[0].set_ylabel("force [N]")
-        ax[0].legend(loc="upper right")
-        ax[0].set_title("Observers on the paper run (Levant velocity)")
-        ax[1].plot(a.t, a["d"] - a["d_hat"], lw=0.8)
-        ax[1].set_ylabel(r"$d-\hat d$ [N]")
-        ax[1].set_ylim(-10, 10)
-        ax[2].plot(a.t, a["x2"] * 1e3, "k--", lw=1, label="velocity $x_2$")
-        ax[2].plot(a.t, a["v_hat"] * 1e3, lw=0.8, alpha=0.8, label=r"Levant $\hat v$")
-        ax[2].set_ylabel("velocity [mm/s]")
-        ax[2].set_xlabel("time [s]")
-        ax[2].legend(loc="upper right")
-        for x in ax:
-            x.grid(alpha=0.3)
-        return fig
-
-    def control() -> Any:
-        fig, ax = plt.subplots(figsize=(8, 4))
-        ax.plot(a.t, a["u"], lw=1, label="with DOB")
-        ax.plot(b.t, b["u"], lw=1, alpha=0.8, label="without DOB")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("control input u [-]")
-        ax.set_title("Control input")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right")
-        return fig
-
-    def lyap() -> Any:
-        fig, ax = plt.subplots(figsize=(8, 4.5))
-        m = R["paper_dob_measured_v"]
-        ax.semilogy(a.t, a["V3"], lw=1, label="$V_3$, paper run (Levant velocity)")
-        ax.semilogy(m.t, m["V3"], lw=1, label="$V_3$, measured velocity")
-        ax.semilogy(m.t, m["V2"], lw=1, label=r"$V_2=V_1+\frac{1}{2}z_2^2+\frac{1}{2}\tilde d^2$, measured velocity")
-        ax.axhline(bound, color="r", ls="--", lw=1.2, label=f"§4 ultimate bound {bound:.3g}")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("Lyapunov function (true states and d)")
-        ax.set_title("Lyapunov function against the theorem's ultimate bound")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="center right", fontsize=8)
-        return fig
-
-    def pump() -> Any:
-        fig, ax = plt.subplots(4, 1, figsize=(8, 10), sharex=True)
-        names = [("pump_dob12", "DOB 1 + DOB 2"), ("pump_dob1", "DOB 1 only"), ("pump_bs", "no DOB"),
-                 ("pump_dob12_measured_ps", "DOB 1 + 2, measured supply")]
-        r0 = R["pump_dob12"]
-        ax[0].plot(r0.t, r0["ps"] / 1e6, lw=1.2, label="supply p1")
-        ax[0].plot(r0.t, r0["x3"] / 1e6, lw=1, label="load pressure x3")
-        ax[0].set_ylabel("pressure [MPa]")
-        ax[0].legend(loc="lower right")
-        ax[0].set_title("Servo fed by the pump: 10 ms flow interruption at 1.00 s")
-        for key, lab in names:
-            r = R[key]
-            ax[1].plot(r.t, r["e"] * 1e6, lw=1, label=lab)
-        ax[1].set_ylabel("error [µm]")
-        ax[1].set_ylim(-900, 900)
-        ax[1].legend(loc="upper left", fontsize=8)
-        ax[2].plot(r0.t, r0["d3_hat"] / 1e9, lw=1)
-        ax[2].set_ylabel(r"DOB 2 $\hat D_3$ [GPa/s]")
-        ax[3].plot(r0.t, r0["qs"] * 6e4, lw=1)
-        ax[3].set_ylabel("servo draw Qs [L/min]")
-        ax[3].set_xlabel("time [s]")
-        for x in ax:
-            x.grid(alpha=0.3)
-            x.set_xlim(0.9, 1.3)
-        return fig
-
-    put("tracking", "tracking.png", tracking)
-    put("observers", "observers.png", observers)
-    put("control", "control.png", control)
-    put("lyapunov", "lyapunov.png", lyap)
-    put("pump", "pump_fed.png", pump)
-    return figs
 
 
 def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, str], bc: dict[str, Any],
@@ -301,7 +176,7 @@ def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = Tru
             entry["steady_max_abs_e"] = analysis.window_metrics(steady, *WINDOW)["max_abs_e"]
         pump[key] = entry
     numbers: dict[str, Any] = {
-        "metrics": {k: r.metrics for k, r in R.items() if r.kind != "circuit"},
+        "metrics": {k: r.metrics for k, r in R.items() if S[k].model_impl.has_controller},
         "dob_improvement_max": R["paper_bs"].metrics["max_abs_e"] / a.metrics["max_abs_e"],
         "dob_improvement_rmse": R["paper_bs"].metrics["rmse_e"] / a.metrics["rmse_e"],
         "gamma": rep.gamma, "condition_holds": rep.holds, "ddmax": rep.ddmax, "theta": rep.theta,
@@ -314,7 +189,8 @@ def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = Tru
     }
     tmp = Path(tempfile.mkdtemp(prefix=".ehpy-reproduce-", dir=out.parent if out.parent.exists() else None))
     try:
-        figs = _figures(tmp, R, rep.v3_bound)
+        from .plots.paper import paper_figures  # matplotlib only when drawing
+        figs = paper_figures(tmp, R, rep.v3_bound, T_SKIP)
         text = build_report(R, S, figs, bc, numbers, time.perf_counter() - t0)
         (tmp / "report.md").write_text(text)
         (tmp / "numbers.json").write_text(json.dumps(numbers, indent=1, default=float))

@@ -1,17 +1,19 @@
-"""Results of one run: arrays by signal name, metrics, status, and writers."""
+"""Results: one run's arrays by signal name, metrics, status and writers; a batch's table."""
 
 from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-STATUS_TEXT = {0: "ok", 1: "non-finite state", 2: "pressure left the physical range",
-               3: "invalid parameters", 4: "cancelled"}
+from . import status as _status
+
+# the servo's texts, kept under the old name (a Result reads its own model's table)
+STATUS_TEXT = {c: s.text for c, s in _status.SERVO.by_code.items()}
 
 
 def _file_mode() -> int:
@@ -48,13 +50,14 @@ class Result:
     """
 
     def __init__(self, t: np.ndarray, signals: Mapping[str, np.ndarray], metrics: Mapping[str, float],
-                 status: int, scenario_text: str, kind: str):
+                 status: int, scenario_text: str, kind: str, statuses: _status.StatusTable = _status.SERVO):
         self.t = t
         self.signals: dict[str, np.ndarray] = dict(signals)
         self.metrics: dict[str, float] = dict(metrics)
         self.status = int(status)
         self.scenario_text = scenario_text
         self.kind = kind
+        self.statuses = statuses
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name == "t":
@@ -72,7 +75,7 @@ class Result:
 
     @property
     def status_text(self) -> str:
-        return STATUS_TEXT.get(self.status, str(self.status))
+        return self.statuses.text(self.status)
 
     def __repr__(self) -> str:
         return (f"Result(kind={self.kind!r}, samples={len(self.t)}, status={self.status} "
@@ -120,3 +123,40 @@ class Result:
         ds.attrs["status"] = self.status
         ds.attrs["scenario"] = self.scenario_text
         return ds
+
+
+class BatchResult:
+    """Results of a batch: ``metrics`` (a numpy structured array, one row per run, with the
+    overridden keys and every metric), ``trajectories`` (signal name → (N, T) array) when kept."""
+
+    def __init__(self, overrides: Mapping[str, np.ndarray], metrics: np.ndarray, t: np.ndarray | None,
+                 traj: np.ndarray | None, invalid: Sequence[Any], metric_names: Sequence[str], signal_names: Sequence[str]):
+        n = metrics.shape[0]
+        fields = [(k, "f8") for k in overrides] + [(m, "i8" if m == "status" else "f8") for m in metric_names]
+        table = np.empty(n, dtype=fields)
+        for k, v in overrides.items():
+            table[k] = v
+        for i, m in enumerate(metric_names):
+            table[m] = metrics[:, i]
+        self.metrics = table
+        self.metric_names: tuple[str, ...] = tuple(metric_names)
+        self.t = t
+        self.invalid: dict[int, str] = {int(i): str(msg) for i, msg in invalid}
+        self.trajectories: dict[str, np.ndarray] = (
+            {name: traj[:, i, :] for i, name in enumerate(signal_names)} if traj is not None else {})
+
+    def __len__(self) -> int:
+        return len(self.metrics)
+
+    @property
+    def status(self) -> np.ndarray:
+        return self.metrics["status"]
+
+    def to_pandas(self) -> Any:
+        import pandas as pd
+        return pd.DataFrame(self.metrics)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name in self.metrics.dtype.names:
+            return self.metrics[name]
+        return self.trajectories[name]

@@ -1,4 +1,4 @@
-"""Figures of single servo runs (circuit figures live in figures_circuit)."""
+"""Figures of single servo runs."""
 
 from __future__ import annotations
 
@@ -6,17 +6,10 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from .result import Result, atomic_write
-
-
-def save(fig: Any, path: str | os.PathLike[str]) -> None:
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, bbox_inches="tight", format="png"))
-    plt.close(fig)
+from ..result import Result
+from .base import save
 
 
 def plot_servo(r: Result, path: str | os.PathLike[str], title: str | None = None) -> None:

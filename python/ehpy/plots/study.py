@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .result import atomic_write
+from ..result import atomic_write
 
 DPI = 120
 
@@ -38,7 +38,7 @@ def _colors(names: list[str]) -> dict[str, Any]:
 
 def plot_all(df: Any, spec: Any, envelope: Mapping[str, Any], outdir: Path) -> list[Path]:
     """Writes envelope.png (when bands exist), ecdf.png and scatter.png (when keys vary)."""
-    if spec.circuit:
+    if not spec.model.has_controller:
         plots = (plot_envelope_circuit, plot_ecdf_circuit, plot_scatter_circuit, "signals")
     else:
         plots = (plot_envelope, plot_ecdf, plot_scatter, "bands")

@@ -9,19 +9,14 @@ threads) and writes the file atomically.
 from __future__ import annotations
 
 import os
-import sys
 from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .plots import save
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from .._toml import TOMLDecodeError, loads
+from .base import save
 
 __all__ = ["fig5_hydcyl", "fig6_hydcyl4", "plot_circuit"]
 
@@ -39,8 +34,8 @@ def _cylinder_labels(r: Any, n: int) -> list[str]:
     """'cylinder i: K, Ac, β' from the scenario text when it is there."""
     labels = [f"cylinder {i + 1}" for i in range(n)]
     try:
-        cyls = tomllib.loads(getattr(r, "scenario_text", "") or "").get("cylinder", [])
-    except tomllib.TOMLDecodeError:
+        cyls = loads(getattr(r, "scenario_text", "") or "").get("cylinder", [])
+    except TOMLDecodeError:
         return labels
     if len(cyls) != n:
         return labels

@@ -1,0 +1,158 @@
+"""The model protocol: what the front needs to know of a model, in one class per model.
+
+A scenario names its model (``model = "servo"``); :data:`ehpy.models.MODELS` maps that name to a
+:class:`Model`, and every step of a run asks it rather than testing the name: validation
+(:meth:`Model.resolve`), the core's arguments (:meth:`Model.core_args`), one run
+(:meth:`Model.run`) and a batch (:meth:`Model.batch`), the keys a batch may vary, the names of
+signals and metrics, the step-size guidance, the status texts and the figure of a run.
+
+Adding a model: a module with a subclass of :class:`Model` and one line in
+``ehpy/models/__init__.py``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from ..errors import ScenarioError
+from ..schema import Num
+from ..status import StatusTable
+
+if TYPE_CHECKING:  # the scenario module imports the models, never the other way round
+    from ..result import BatchResult, Result
+    from ..scenario import Scenario
+
+__all__ = ["MEMORY_SHARE", "Model", "available_bytes"]
+
+MEMORY_SHARE = 0.8  # a batch may fill at most this share of the free memory
+_FALLBACK_MEMORY = 8e9  # bytes assumed free where the OS cannot tell
+_BYTES = 8  # float64
+
+
+def available_bytes() -> float:
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        return _FALLBACK_MEMORY
+
+
+class Model:
+    """One model of the front. Subclasses fill in the methods; the shared ones are here."""
+
+    name: str = ""
+    statuses: StatusTable
+    has_controller: bool = True  # a controller to choose (study ``controllers``, stability check)
+    noisy: bool = True  # takes a per-run ``noise.seed``
+    noun: str = "scenario"  # in messages: "not a numeric scenario key"
+
+    # --- scenario ---------------------------------------------------------------------------
+    def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
+        """Validates the parsed TOML and returns it with every default filled (raises
+        :class:`ehpy.ScenarioError`)."""
+        raise NotImplementedError
+
+    def pin(self, raw: dict[str, Any], resolved: Mapping[str, Any]) -> None:
+        """Before :meth:`ehpy.Scenario.replace` perturbs raw: fix what must stay nominal."""
+
+    def set_key(self, raw: dict[str, Any], resolved: Mapping[str, Any], key: str, value: Any,
+                source: str) -> None:
+        """Sets a dotted key in raw data, as a batch override of it would."""
+        set_dotted(raw, key, value, source)
+
+    def core_args(self, resolved: Mapping[str, Any]) -> Any:
+        """What the core's functions for this model take."""
+        raise NotImplementedError
+
+    # --- runs -------------------------------------------------------------------------------
+    def run(self, sc: Scenario) -> Result:
+        raise NotImplementedError
+
+    def batch(self, sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep: bool, threads: int | None,
+              progress: Callable[[int], None] | None, first_index: int) -> BatchResult:
+        """N runs, ``overrides`` already checked against :meth:`batch_keys`."""
+        raise NotImplementedError
+
+    def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
+        """The numeric keys a batch may override."""
+        raise NotImplementedError
+
+    def metric_names(self, resolved: Mapping[str, Any]) -> list[str]:
+        raise NotImplementedError
+
+    def signal_names(self, resolved: Mapping[str, Any]) -> list[str]:
+        """Every signal of a run by one name each."""
+        raise NotImplementedError
+
+    def signal(self, trajectories: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+        """One signal of :meth:`signal_names` from a batch's trajectories: (N, T)."""
+        return trajectories[name]
+
+    def check_fits(self, sc: Scenario, n: int, keep: bool) -> None:
+        """Refuses a batch whose results would not fit in the free memory."""
+        sim = sc.resolved["sim"]
+        n_saved = round(sim["t_end"] / sim["dt"]) // sim["save_every"] + 1
+        per_run = len(self.metric_names(sc.resolved)) + (len(self.signal_names(sc.resolved)) * n_saved if keep else 0)
+        need = float(_BYTES) * n * per_run
+        avail = MEMORY_SHARE * available_bytes()
+        if need > avail:
+            raise ScenarioError(sc.source, "sim.save_every" if keep else "n", sc.get("sim.save_every") if keep else n,
+                                f"the results would need {need / 1e9:.2f} GB, more than the {avail / 1e9:.2f} GB "
+                                "of memory free; raise sim.save_every, shorten sim.t_end or keep metrics only")
+
+    # --- analysis ---------------------------------------------------------------------------
+    def guidance(self, sc: Scenario) -> Mapping[str, Any]:
+        """The core's step-size guidance for a scenario (see :mod:`ehpy.guidance`)."""
+        raise NotImplementedError
+
+    def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
+        """The schema entry (allowed range) of a batch key."""
+        raise NotImplementedError
+
+    def nominal(self, resolved: Mapping[str, Any], key: str) -> float:
+        """The value of a batch key in a resolved scenario."""
+        raise NotImplementedError
+
+    def default_controllers(self, resolved: Mapping[str, Any]) -> list[str]:
+        """The study's controllers when the study names none."""
+        return [self.name]
+
+    def envelope_signals(self, resolved: Mapping[str, Any]) -> list[str]:
+        """Signals of a study's envelope plot, always kept."""
+        raise NotImplementedError
+
+    def study_signals(self, resolved: Mapping[str, Any]) -> list[str]:
+        """Signals a study keeps when its ``[output] signals`` names none."""
+        return self.envelope_signals(resolved)
+
+    def changes_grid(self, key: str) -> bool:
+        """Whether a batch override of key changes the time grid (then a study keeps metrics only)."""
+        return False
+
+    def plot(self, r: Result, path: str | os.PathLike[str], title: str | None = None) -> None:
+        """The figure of one run."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"<model {self.name}>"
+
+
+def set_dotted(raw: dict[str, Any], key: str, value: Any, source: str) -> None:
+    """raw[a][b][c] = value for key "a.b.c", making the tables on the way."""
+    parts = key.split(".")
+    d = raw
+    for p in parts[:-1]:
+        nxt = d.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ScenarioError(source, key, value, f"{p} is not a table")
+        d = nxt
+    d[parts[-1]] = value
+
+
+def columns(overrides: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+    """The (n, k) contiguous matrix of override columns."""
+    cols: Sequence[np.ndarray] = list(overrides.values())
+    return np.ascontiguousarray(np.column_stack(cols)) if cols else np.zeros((n, 0))

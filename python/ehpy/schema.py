@@ -1,0 +1,138 @@
+"""The scenario schema's value types (number, text, flag, vector, table) and the check of a
+nested table against a schema: the vocabulary every model's schema is written in."""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping
+from typing import Any
+
+from .errors import ScenarioError
+
+__all__ = ["Bool", "Num", "Tbl", "Text", "Vec", "in_range", "range_text", "resolve_section"]
+
+
+class Num:
+    def __init__(self, default: float, *, gt: float | None = None, ge: float | None = None,
+                 integer: bool = False, inf: bool = False, choices: tuple[int, ...] | None = None):
+        self.default, self.gt, self.ge, self.integer, self.inf, self.choices = default, gt, ge, integer, inf, choices
+
+    def check(self, source: str, key: str, v: Any) -> float:
+        kind = "an integer" if self.integer else "a number"
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
+        if self.integer and (isinstance(v, float) and not v.is_integer()):
+            raise ScenarioError(source, key, v, f"must be an integer{self._range()}")
+        if math.isnan(v) or (math.isinf(v) and not (self.inf and v > 0)):
+            raise ScenarioError(source, key, v, f"must be a finite number{self._range()}"
+                                + (" (inf = no limit)" if self.inf else ""))
+        if self.gt is not None and not v > self.gt:
+            raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
+        if self.ge is not None and not v >= self.ge:
+            raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
+        if self.choices is not None and v not in self.choices:
+            raise ScenarioError(source, key, v, f"must be one of {', '.join(map(str, self.choices))}")
+        return int(v) if self.integer else float(v)
+
+    def _range(self) -> str:
+        if self.gt is not None:
+            return f" > {self.gt:g}"
+        if self.ge is not None:
+            return f" >= {self.ge:g}"
+        return ""
+
+
+class Text:
+    def __init__(self, default: str, choices: tuple[str, ...]):
+        self.default, self.choices = default, choices
+
+    def check(self, source: str, key: str, v: Any) -> str:
+        if not isinstance(v, str) or v not in self.choices:
+            raise ScenarioError(source, key, v, "must be one of " + ", ".join(f'"{c}"' for c in self.choices))
+        return v
+
+
+class Bool:
+    def __init__(self, default: bool):
+        self.default = default
+
+    def check(self, source: str, key: str, v: Any) -> bool:
+        if not isinstance(v, bool):
+            raise ScenarioError(source, key, v, "must be true or false")
+        return v
+
+
+class Vec:
+    def __init__(self, default: list[float]):
+        self.default = default
+
+    def check(self, source: str, key: str, v: Any) -> list[float]:
+        n = len(self.default)
+        if not isinstance(v, list) or len(v) != n:
+            raise ScenarioError(source, key, v, f"must be a list of {n} numbers")
+        return [Num(0.0).check(source, f"{key}[{i}]", x) for i, x in enumerate(v)]
+
+
+class Tbl:
+    """A piecewise-linear table {t = [...], <col> = [...]}; a repeated time is a step."""
+
+    def __init__(self, col: str, default: dict[str, list[float]] | None = None):
+        self.col, self.default = col, default
+
+    def check(self, source: str, key: str, v: Any) -> dict[str, list[float]]:
+        allowed = f"must be a table {{t = [...], {self.col} = [...]}} of equally long number lists, t not decreasing"
+        if not isinstance(v, dict) or set(v) != {"t", self.col}:
+            raise ScenarioError(source, key, v, allowed)
+        t, y = v["t"], v[self.col]
+        if not isinstance(t, list) or not isinstance(y, list) or len(t) != len(y) or not t:
+            raise ScenarioError(source, key, v, allowed)
+        t = [Num(0.0).check(source, f"{key}.t[{i}]", x) for i, x in enumerate(t)]
+        y = [Num(0.0).check(source, f"{key}.{self.col}[{i}]", x) for i, x in enumerate(y)]
+        if any(b < a for a, b in zip(t, t[1:])):
+            raise ScenarioError(source, f"{key}.t", t, "times must not decrease")
+        return {"t": t, self.col: y}
+
+
+def resolve_section(schema: Mapping[str, Any], data: Any, source: str, prefix: str) -> dict[str, Any]:
+    if not isinstance(data, dict):
+        raise ScenarioError(source, prefix, data, "must be a table")
+    for k in data:
+        if k not in schema:
+            allowed = ", ".join(sorted(schema))
+            raise ScenarioError(source, f"{prefix}.{k}" if prefix else k, data[k],
+                                f"unknown key; allowed here: {allowed}")
+    out: dict[str, Any] = {}
+    for k, spec in schema.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(spec, dict):
+            out[k] = resolve_section(spec, data.get(k, {}), source, key)
+        elif k in data:
+            out[k] = spec.check(source, key, data[k])
+        else:
+            out[k] = copy.deepcopy(spec.default)
+    return out
+
+
+def range_text(spec: Num) -> str:
+    """The allowed range of a number, as a phrase ("> 0", ">= 0", "one of 1, 2", "finite")."""
+    if spec.choices is not None:
+        return "one of " + ", ".join(map(str, spec.choices))
+    if spec.gt is not None:
+        return f"> {spec.gt:g}"
+    if spec.ge is not None:
+        return f">= {spec.ge:g}"
+    return "finite"
+
+
+def in_range(spec: Num | None, v: float) -> bool:
+    """Whether v is allowed by spec (None: any finite number)."""
+    if spec is None:
+        return math.isfinite(v)
+    if not math.isfinite(v) and not (spec.inf and v == math.inf):
+        return False
+    if spec.gt is not None and not v > spec.gt:
+        return False
+    if spec.choices is not None and v not in spec.choices:
+        return False
+    return not (spec.ge is not None and not v >= spec.ge)

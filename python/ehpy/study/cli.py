@@ -1,0 +1,45 @@
+"""``ehpy montecarlo``: the command-line entry of a study."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from .runner import run_study
+from .spec import builtin_study_names
+
+
+def add_montecarlo_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Adds ``montecarlo STUDY.toml [--out DIR] [--threads N] [--scheduler ADDRESS] [--resume]
+    [--chunk-size N]`` to an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "montecarlo", help="run a Monte-Carlo study (SPEC §8.6)",
+        description="Runs a Monte-Carlo study file (or a built-in study: " + ", ".join(builtin_study_names())
+        + ") and writes metrics.parquet, summary.md and plots to DIR.")
+    p.add_argument("study", metavar="STUDY.toml", help="study file or built-in study name")
+    p.add_argument("--out", metavar="DIR", help="output directory (default ehpy-results/montecarlo-NAME)")
+    p.add_argument("--threads", type=int, metavar="N", help="threads (default: all cores; with --scheduler: "
+                   "each worker's own)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks on a Dask distributed scheduler")
+    p.add_argument("--resume", action="store_true", help="complete an interrupted study in DIR")
+    p.add_argument("--chunk-size", type=int, metavar="N", dest="chunk_size", help="samples per chunk")
+    p.set_defaults(func=cmd_montecarlo)
+    return p
+
+
+def cmd_montecarlo(args: argparse.Namespace) -> int:
+    """Runs ``ehpy montecarlo``; ScenarioError and KeyboardInterrupt propagate to main()."""
+    st = run_study(args.study, out=args.out, client=args.scheduler, progress=True, threads=args.threads,
+                   resume=args.resume, chunk_size=args.chunk_size)
+    rate = st.runs_this_call / st.elapsed if st.elapsed > 0 else float("nan")
+    print(f"{st.spec.name}: {st.spec.n_runs} runs ({st.runs_this_call} run now) in {st.elapsed:.1f} s"
+          + (f", {rate:.0f} runs/s" if st.runs_this_call else ""))
+    failed = int((st.metrics["status"] != 0).sum())
+    print(f"failed runs: {failed} of {len(st.metrics)}")
+    print(f"metrics:  {st.out.metrics}")
+    print(f"summary:  {st.out.summary}")
+    if st.out.trajectories:
+        print(f"trajectories: {st.out.trajectories}")
+    for p in st.out.plots:
+        print(f"plot:     {p}")
+    return 0

@@ -1,0 +1,312 @@
+"""A study file: reading, validation and the resolved :class:`StudySpec` (everything a run needs)."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .. import _toml
+from .._core import __version__
+from ..errors import ScenarioError
+from ..models import Model
+from ..models.base import available_bytes
+from ..scenario import Scenario, builtin_names
+from .distributions import Dist, _int, _parse_dist
+from .sampling import SAMPLERS, sample_unit
+
+CONTROLLERS = ("backstepping-dob", "backstepping", "pid", "none")
+
+
+KEEP = ("metrics", "trajectories")
+
+
+DEFAULT_ENVELOPE = 64
+
+
+DEFAULT_POINTS = 1000          # default trajectory stride keeps at most this many intervals
+
+
+
+
+TOP_KEYS = ("scenario", "n", "seed", "sampler", "controllers", "chunk_size", "set", "vary", "output")
+
+
+OUTPUT_KEYS = ("keep", "stride", "signals", "envelope", "plots")
+
+
+_BYTES = 8                     # float64
+SAMPLE_COPIES = 4              # the unit samples, the values and their copies on the way to the core
+KEPT_SIGNAL_SHARE = 0.5        # one kept signal of all runs may fill at most this share of free memory
+
+
+FORMAT = "ehpy-study/1"
+
+
+def builtin_study_names() -> list[str]:
+    files = resources.files("ehpy").joinpath("studies")
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def _flatten(d: Mapping[str, Any], prefix: str, is_leaf: Callable[[Any], bool]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict) and not is_leaf(v):
+            out.update(_flatten(v, key, is_leaf))
+        else:
+            out[key] = v
+    return out
+
+
+def envelope_signals(sc: Scenario) -> list[str]:
+    """Signals of the envelope plot, always kept: e for the servo; p1 and the first cylinder's
+    x (the rod's z) for a circuit."""
+    return sc.model_impl.envelope_signals(sc.resolved)
+
+
+@dataclass
+class StudySpec:
+    """A validated study: everything needed to run it, resolved."""
+
+    source: str
+    name: str
+    scenario: Scenario
+    scenario_label: str
+    n: int
+    seed: int
+    sampler: str
+    controllers: list[str]
+    vary: list[Dist]
+    fixed: dict[str, Any]
+    keep: str
+    stride: int
+    signals: list[str]
+    envelope: int
+    plots: bool
+    chunk_size: int | None
+    scenarios: dict[str, Scenario] = field(default_factory=dict)
+    _hash: str = ""
+
+    @property
+    def model(self) -> Model:
+        return self.scenario.model_impl
+
+    @property
+    def circuit(self) -> bool:
+        """Kept for callers of the old attribute; the package itself asks :attr:`model`."""
+        return self.model.noun == "circuit"
+
+    @property
+    def metric_names(self) -> list[str]:
+        """The metric columns, in the core's order."""
+        return self.model.metric_names(self.scenario.resolved)
+
+    @property
+    def envelope_signals(self) -> list[str]:
+        return envelope_signals(self.scenario)
+
+    @property
+    def keys(self) -> list[str]:
+        return [d.key for d in self.vary]
+
+    @property
+    def n_runs(self) -> int:
+        return self.n * len(self.controllers)
+
+    @property
+    def grid_varied(self) -> bool:
+        return any(self.model.changes_grid(k) for k in self.keys)
+
+    @property
+    def noisy(self) -> bool:
+        if not self.model.noisy:
+            return False
+        return self.scenario.get("noise.position_std") > 0 or "noise.position_std" in self.keys
+
+    def run_texts(self, trajectories: bool) -> list[str]:
+        """Scenario TOML per controller, as run (with trajectories: save_every × stride)."""
+        out = []
+        for c in self.controllers:
+            sc = self.scenarios[c]
+            if trajectories and self.stride > 1:
+                sc = sc.replace(**{"sim.save_every": int(sc.get("sim.save_every")) * self.stride})
+            out.append(sc.to_toml())
+        return out
+
+    def unit_samples(self) -> np.ndarray:
+        return sample_unit(self.sampler, self.n, len(self.vary), self.seed)
+
+    def samples(self) -> np.ndarray:
+        """The (n, d) parameter values, sample by sample."""
+        u = self.unit_samples()
+        cols = [d.ppf(u[:, j]) for j, d in enumerate(self.vary)]
+        return np.column_stack(cols).astype(np.float64) if cols else np.zeros((self.n, 0))
+
+    def identity(self) -> dict[str, Any]:
+        """Everything that decides the numbers (hashed into the manifest)."""
+        return {"format": FORMAT, "ehpy": __version__, "n": self.n, "seed": self.seed, "sampler": self.sampler,
+                "controllers": self.controllers, "vary": [d.to_json() for d in self.vary], "keep": self.keep,
+                "stride": self.stride if self.keep == "trajectories" else None,
+                "signals": self.signals if self.keep == "trajectories" else None,
+                "scenarios": self.run_texts(self.keep == "trajectories")}
+
+    def hash(self) -> str:
+        if not self._hash:
+            text = json.dumps(self.identity(), sort_keys=True, separators=(",", ":"))
+            self._hash = hashlib.sha256(text.encode()).hexdigest()
+        return self._hash
+
+
+def load_study(study: str | os.PathLike | Mapping[str, Any] | StudySpec, source: str | None = None) -> StudySpec:
+    """Reads and validates a study: a file path, a built-in study name, or a dict of its contents."""
+    if isinstance(study, StudySpec):
+        return study
+    base_dir = Path.cwd()
+    name = "study"
+    if isinstance(study, Mapping):
+        raw = dict(study)
+        source = source or "<study>"
+    else:
+        arg = os.fspath(study)
+        p = Path(arg)
+        if p.is_file():
+            source, base_dir, name = source or arg, p.resolve().parent, p.stem
+            try:
+                text = p.read_text()
+            except (OSError, UnicodeDecodeError) as e:
+                raise ScenarioError(arg, "", "", f"cannot read: {e}") from None
+        elif not arg.endswith(".toml") and arg in builtin_study_names():
+            source, name = source or f"builtin:{arg}", arg
+            text = resources.files("ehpy").joinpath("studies", f"{arg}.toml").read_text()
+        else:
+            raise ScenarioError(arg, "", "", "no such study file" + ("" if arg.endswith(".toml") else
+                                "; built-in studies: " + ", ".join(builtin_study_names())))
+        try:
+            raw = _toml.loads(text)
+        except _toml.TOMLDecodeError as e:
+            raise ScenarioError(source, "", "", f"TOML syntax error: {e}") from None
+    return _parse_study(raw, source, base_dir, name)
+
+
+def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str) -> StudySpec:
+    for k in raw:
+        if k not in TOP_KEYS:
+            raise ScenarioError(source, k, raw[k], "unknown key; allowed: " + ", ".join(TOP_KEYS))
+    # scenario
+    sarg = raw.get("scenario", "paper")
+    if not isinstance(sarg, str) or not sarg:
+        raise ScenarioError(source, "scenario", sarg, "must be a built-in scenario name or a file path")
+    cand = Path(sarg) if Path(sarg).is_absolute() else base_dir / sarg
+    if cand.is_file() or sarg.endswith(".toml") or "/" in sarg:
+        if not cand.is_file():
+            raise ScenarioError(source, "scenario", sarg, f"no such scenario file ({cand})")
+        sc = Scenario.load(cand)
+        label = str(cand)
+    else:
+        if sarg not in builtin_names():
+            raise ScenarioError(source, "scenario", sarg, "no such file or built-in scenario; built-in: "
+                                + ", ".join(builtin_names()))
+        sc = Scenario.builtin(sarg)
+        label = f"builtin:{sarg}"
+    model = sc.model_impl
+    # fixed changes
+    setv = raw.get("set", {})
+    if not isinstance(setv, dict):
+        raise ScenarioError(source, "set", setv, "must be a table of dotted scenario keys")
+    fixed = _flatten(setv, "", lambda v: "t" in v)
+    if fixed:
+        # as if the file were edited: nothing pinned, so the controller's model follows the plant
+        sc = Scenario(sc.edited(copy.deepcopy(sc.raw), fixed, f"{source} [set]"), f"{source} [set]")
+        label += " + [set] " + ", ".join(f"{k} = {v!r}" for k, v in fixed.items())
+    n = _int(source, "n", raw.get("n", 100), 1)
+    seed = _int(source, "seed", raw.get("seed", 0), 0, 2 ** 63)
+    sampler = raw.get("sampler", "random")
+    if sampler not in SAMPLERS:
+        raise ScenarioError(source, "sampler", sampler, "must be one of " + ", ".join(f'"{s}"' for s in SAMPLERS))
+    if not model.has_controller and "controllers" in raw:
+        raise ScenarioError(source, "controllers", raw["controllers"], f"a {model.name} scenario has no "
+                            "controller; remove controllers")
+    # a study without a controller runs one "controller" named after the model, so that its table
+    # has the servo study's columns and every per-controller step (chunks, bands, plots) applies as is
+    ctl = raw.get("controllers", model.default_controllers(sc.resolved))
+    if isinstance(ctl, str):
+        ctl = [ctl]
+    if not isinstance(ctl, list) or not ctl or not all(isinstance(c, str) for c in ctl):
+        raise ScenarioError(source, "controllers", ctl, "must be a non-empty list of: " + ", ".join(CONTROLLERS))
+    for c in (ctl if model.has_controller else []):
+        if c not in CONTROLLERS:
+            raise ScenarioError(source, "controllers", c, "must be one of " + ", ".join(f'"{x}"' for x in CONTROLLERS))
+    if len(set(ctl)) != len(ctl):
+        raise ScenarioError(source, "controllers", ctl, "must not repeat a controller")
+    chunk = raw.get("chunk_size")
+    chunk = None if chunk is None else _int(source, "chunk_size", chunk, 1)
+    # output
+    out = raw.get("output", {})
+    if not isinstance(out, dict):
+        raise ScenarioError(source, "output", out, "must be a table")
+    for k in out:
+        if k not in OUTPUT_KEYS:
+            raise ScenarioError(source, f"output.{k}", out[k], "unknown key; allowed: " + ", ".join(OUTPUT_KEYS))
+    keep = out.get("keep", "metrics")
+    if keep not in KEEP:
+        raise ScenarioError(source, "output.keep", keep, 'must be "metrics" or "trajectories"')
+    saved = round(sc.get("sim.t_end") / sc.get("sim.dt")) // int(sc.get("sim.save_every"))
+    stride = _int(source, "output.stride", out.get("stride", max(1, math.ceil(saved / DEFAULT_POINTS))), 1)
+    all_signals = model.signal_names(sc.resolved)
+    first = envelope_signals(sc)
+    sig = out.get("signals", model.study_signals(sc.resolved))
+    if not isinstance(sig, list) or not all(isinstance(s, str) for s in sig):
+        raise ScenarioError(source, "output.signals", sig, "must be a list of: " + ", ".join(all_signals))
+    for s in sig:
+        if s not in all_signals:
+            raise ScenarioError(source, "output.signals", s, "no such signal; signals: " + ", ".join(all_signals))
+    signals = first + [s for s in dict.fromkeys(sig) if s not in first]
+    envelope = _int(source, "output.envelope", out.get("envelope", DEFAULT_ENVELOPE), 0)
+    plots = out.get("plots", True)
+    if not isinstance(plots, bool):
+        raise ScenarioError(source, "output.plots", plots, "must be true or false")
+    # varied keys
+    vary_raw = raw.get("vary", {})
+    if not isinstance(vary_raw, dict):
+        raise ScenarioError(source, "vary", vary_raw, "must be a table of dotted scenario keys")
+    flat = _flatten(vary_raw, "", lambda v: "dist" in v)
+    numeric = set(model.batch_keys(sc.resolved))
+    listed = [k for k in model.batch_keys(sc.resolved) if k != "noise.seed"]
+    vary = []
+    for key, spec in flat.items():
+        if key not in numeric:
+            raise ScenarioError(source, f'vary."{key}"', spec, f"not a numeric {model.noun} "
+                                "key; numeric keys: " + ", ".join(listed))
+        if key == "noise.seed":
+            raise ScenarioError(source, f'vary."{key}"', spec, "the study sets noise.seed per sample "
+                                "(from the study seed); vary another key")
+        if key in fixed:
+            raise ScenarioError(source, f'vary."{key}"', spec, "is also fixed in [set]; keep one")
+        if keep == "trajectories" and model.changes_grid(key):
+            raise ScenarioError(source, f'vary."{key}"', spec, 'changes the time grid, so it can only vary '
+                                'with [output] keep = "metrics"')
+        vary.append(_parse_dist(source, key, spec, sc))
+    spec_ = StudySpec(source=source, name=name, scenario=sc, scenario_label=label, n=n, seed=seed, sampler=sampler,
+                      controllers=list(ctl), vary=vary, fixed=fixed, keep=keep, stride=stride, signals=signals,
+                      envelope=envelope, plots=plots, chunk_size=chunk)
+    for c in ctl:
+        spec_.scenarios[c] = sc.replace(**{"controller.kind": c}) if model.has_controller else sc
+    if n * max(1, len(vary)) * _BYTES * SAMPLE_COPIES > available_bytes():
+        raise ScenarioError(source, "n", n, "the samples alone would not fit in memory")
+    if keep == "trajectories":
+        t_pts = saved // stride + 1
+        need = spec_.n_runs * t_pts * _BYTES
+        if need > KEPT_SIGNAL_SHARE * available_bytes():
+            raise ScenarioError(source, "output.stride", stride, f"one kept signal of all runs would need "
+                                f"{need / 1e9:.2f} GB; raise output.stride or keep metrics")
+    return spec_

@@ -1,0 +1,123 @@
+"""The text of summary.md: percentiles and failures per controller, paired comparisons."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .. import status as _status
+from ..models.servo import SERVO_METRICS
+from .spec import StudySpec
+
+NOT_SUMMARIZED = ("status", "t_stop")  # the outcome of a run, counted under Failures instead
+PERCENTILES = (5, 50, 95)
+RATIO_PERCENTILES = (50, 95)
+PAIRED_METRICS = ("rmse_e", "max_abs_e", "rms_u")  # compared sample by sample between controllers
+SUMMARY_METRICS = [m for m in SERVO_METRICS if m not in NOT_SUMMARIZED]
+# short names of the failure codes, from the one status table of each model
+STATUS_NAMES = _status.SERVO.failures()
+
+
+def _g(x: float) -> str:
+    return "—" if not np.isfinite(x) else f"{x:.4g}"
+
+
+CIRCUIT_STATUS_NAMES = _status.CIRCUIT.failures()
+
+
+def _varied_lines(spec: StudySpec, nothing: str) -> list[str]:
+    if not spec.vary:
+        return [f"- varied: {nothing}"]
+    return ["- varied:", *(f"  - `{d.key}`: {d.describe()}" for d in spec.vary)]
+
+
+def _uncontrolled_summary(df: Any, spec: StudySpec, envelope_note: str | None) -> str:
+    """summary.md of a study without controllers (a circuit): failures and p5/p50/p95 of every metric."""
+    names = spec.model.statuses.failures()
+    L: list[str] = [f"# Monte-Carlo study: {spec.name}", ""]
+    L.append(f"- study: `{spec.source}`")
+    L.append(f"- scenario: `{spec.scenario_label}` (circuit, {len(spec.scenario.resolved['cylinder'])} cylinders"
+             + (", rod" if "rod" in spec.scenario.resolved else "") + ")")
+    L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) = {spec.n_runs} runs")
+    L += _varied_lines(spec, "nothing")
+    L.append(f"- metrics over t ≥ {spec.scenario.get('sim.t_skip'):g} s of {spec.scenario.get('sim.t_end'):g} s; "
+             "percentiles over the runs with status 0")
+    if envelope_note:
+        L.append(f"- {envelope_note}")
+    st = df["status"].to_numpy()
+    bad = int((st != 0).sum())
+    L += ["", "## Failures", "", "| runs | failed | rate | "
+          + " | ".join(f"status {k} ({v})" for k, v in names.items()) + " |",
+          "|---:|---:|---:|" + "---:|" * len(names),
+          f"| {len(st)} | {bad} | {100 * bad / max(1, len(st)):.1f} % | "
+          + " | ".join(str(int((st == k).sum())) for k in names) + " |"]
+    L += ["", "## Metrics", "", "| metric | p5 | p50 | p95 |", "|---|---:|---:|---:|"]
+    ok = df[df["status"] == 0]
+    for m in spec.metric_names:
+        if m in NOT_SUMMARIZED:
+            continue
+        v = ok[m].to_numpy(dtype=float)
+        v = v[np.isfinite(v)]
+        cells = [_g(x) for x in np.percentile(v, PERCENTILES)] if len(v) else ["—"] * 3
+        L.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(L) + "\n"
+
+
+def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str:
+    """The text of summary.md: per controller percentiles and failure rate, paired comparisons
+    (a circuit study: percentiles of the circuit metrics and the failure rate)."""
+    if not spec.model.has_controller:
+        return _uncontrolled_summary(df, spec, envelope_note)
+    names = spec.model.statuses.failures()
+    L: list[str] = [f"# Monte-Carlo study: {spec.name}", ""]
+    L.append(f"- study: `{spec.source}`")
+    L.append(f"- scenario: `{spec.scenario_label}`")
+    L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) × {len(spec.controllers)} controllers "
+             f"({', '.join(spec.controllers)}) = {spec.n_runs} runs, paired (same parameters, same noise seed)")
+    L += _varied_lines(spec, "nothing (noise seeds only)")
+    t_skip = spec.scenario.get("sim.t_skip")
+    L.append(f"- metrics over t ≥ {t_skip:g} s of {spec.scenario.get('sim.t_end'):g} s; percentiles over the "
+             "runs with status 0")
+    if envelope_note:
+        L.append(f"- {envelope_note}")
+    L += ["", "## Failures", "", "| controller | runs | failed | rate | "
+          + " | ".join(f"status {k} ({v})" for k, v in names.items()) + " |",
+          "|---|---:|---:|---:|" + "---:|" * len(names)]
+    for c in spec.controllers:
+        st = df.loc[df["controller"] == c, "status"].to_numpy()
+        bad = int((st != 0).sum())
+        L.append(f"| {c} | {len(st)} | {bad} | {100 * bad / max(1, len(st)):.1f} % | "
+                 + " | ".join(str(int((st == k).sum())) for k in names) + " |")
+    L += ["", "## Metrics (p5 / p50 / p95)", "", "| metric | " + " | ".join(spec.controllers) + " |",
+          "|---|" + "---|" * len(spec.controllers)]
+    ok = {c: df[(df["controller"] == c) & (df["status"] == 0)] for c in spec.controllers}
+    for m in SUMMARY_METRICS:
+        cells = []
+        for c in spec.controllers:
+            v = ok[c][m].to_numpy(dtype=float)
+            v = v[np.isfinite(v)]
+            cells.append(" / ".join(_g(x) for x in np.percentile(v, PERCENTILES)) if len(v) else "—")
+        L.append(f"| {m} | " + " | ".join(cells) + " |")
+    if len(spec.controllers) > 1:
+        a = spec.controllers[0]
+        L += ["", f"## Paired comparison against {a} (A)", "",
+              ("Per sample, the ratio metric(B)/metric(A) over the samples where both runs succeeded; "
+              "ratio > 1 means A is better."), ""]
+        L += ["| B | metric | samples | median B/A | p95 B/A | A better | only A failed | only B failed |",
+              "|---|---|---:|---:|---:|---:|---:|---:|"]
+        piv = df.pivot(index="sample", columns="controller")
+        for b in spec.controllers[1:]:
+            sa, sb = piv["status"][a].to_numpy(), piv["status"][b].to_numpy()
+            both = (sa == 0) & (sb == 0)
+            for m in PAIRED_METRICS:
+                va, vb = piv[m][a].to_numpy(dtype=float)[both], piv[m][b].to_numpy(dtype=float)[both]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    r = vb / va
+                r = r[np.isfinite(r)]
+                med, p95 = (np.percentile(r, RATIO_PERCENTILES) if len(r) else (np.nan, np.nan))
+                better = float(np.mean(va < vb)) if both.any() else np.nan
+                L.append(f"| {b} | {m} | {int(both.sum())} | {_g(med)} | {_g(p95)} | "
+                         f"{'—' if not np.isfinite(better) else f'{100 * better:.1f} %'} | "
+                         f"{int(((sa != 0) & (sb == 0)).sum())} | {int(((sa == 0) & (sb != 0)).sum())} |")
+    return "\n".join(L) + "\n"
