@@ -25,11 +25,13 @@ the base scenario itself is unstable.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ScenarioError
+from .scenario import Scenario
 
 __all__ = ["Guidance", "Mode", "StepSizeWarning", "check", "enforce", "guidance_lines"]
 
@@ -144,11 +146,9 @@ class Guidance:
         return out
 
 
-def _as_scenario(scenario: Any) -> Any:
-    from .scenario import Scenario
+def _as_scenario(scenario: Any) -> Scenario:
     if isinstance(scenario, Scenario):
         return scenario
-    import os
     return Scenario.from_arg(os.fspath(scenario))
 
 

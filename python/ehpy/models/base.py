@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
 
@@ -22,15 +22,29 @@ from ..errors import ScenarioError
 from ..schema import Num
 from ..status import StatusTable
 
-if TYPE_CHECKING:  # the scenario module imports the models, never the other way round
+if TYPE_CHECKING:
     from ..result import BatchResult, Result
-    from ..scenario import Scenario
 
-__all__ = ["MEMORY_SHARE", "Model", "available_bytes"]
+__all__ = ["MEMORY_SHARE", "Model", "Scenario", "available_bytes"]
 
 MEMORY_SHARE = 0.8  # a batch may fill at most this share of the free memory
 _FALLBACK_MEMORY = 8e9  # bytes assumed free where the OS cannot tell
 _BYTES = 8  # float64
+
+
+class Scenario(Protocol):
+    """What a model reads of an :class:`ehpy.Scenario` (which imports the models: they never
+    import it)."""
+
+    source: str
+    model: str
+    resolved: dict[str, Any]
+
+    def core_args(self) -> Any: ...
+
+    def to_toml(self) -> str: ...
+
+    def get(self, key: str) -> Any: ...
 
 
 def available_bytes() -> float:

@@ -30,20 +30,24 @@ import math
 import os
 import re
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
 
-from .. import _core
-from .. import status as _status
+from .._core import (
+    CIRCUIT_CYLINDER_SIGNALS,
+    CIRCUIT_ROD_SIGNALS,
+    CIRCUIT_SCALAR_SIGNALS,
+    circuit_guidance,
+    simulate_circuit,
+    simulate_circuit_batch,
+)
 from .._toml import dumps as dumps_toml
 from ..errors import ScenarioError
 from ..result import BatchResult, Result
 from ..schema import Bool, Num, Tbl, Text
-from .base import Model, set_dotted
-
-if TYPE_CHECKING:
-    from ..scenario import Scenario
+from ..status import CIRCUIT as CIRCUIT_STATUS
+from .base import Model, Scenario, set_dotted
 
 __all__ = [
     "CIRCUIT",
@@ -80,7 +84,7 @@ SCHEMA: dict[str, Any] = {
 VALVE_KEYS = ("cd", "rho", "c1", "area")
 
 METRIC_DOC = f"""\
-status, t_stop      {_status.CIRCUIT.doc()} (2: rod model);
+status, t_stop      {CIRCUIT_STATUS.doc()} (2: rod model);
                     t_stop is t_end, or when the run stopped
 max_p1, min_p1, mean_p1, final_p1   pump pressure over t >= t_skip [Pa]
 max_loop_residual   largest relative residual of the algebraic loop at the grid points
@@ -199,7 +203,7 @@ def _check_numerics(r: dict[str, Any], source: str) -> None:
 
 
 def core_args(resolved: Mapping[str, Any]) -> dict[str, Any]:
-    """The configuration dict ``_core.simulate_circuit`` takes, for a resolved scenario."""
+    """The configuration dict ``simulate_circuit`` takes, for a resolved scenario."""
     sim, pump, valve = resolved["sim"], resolved["pump"], resolved["valve"]
     rod = resolved.get("rod")
     cylinders = []
@@ -225,7 +229,7 @@ def simulate(resolved: Mapping[str, Any], source: str) -> Any:
     """Runs a resolved circuit scenario in Rust (GIL released) and returns an :class:`ehpy.Result`
     of kind ``"circuit"``."""
     try:
-        out = _core.simulate_circuit(core_args(resolved))
+        out = simulate_circuit(core_args(resolved))
     except ValueError as e:
         raise ScenarioError(source, "", "", str(e)) from None
     t = out.pop("t")
@@ -233,7 +237,7 @@ def simulate(resolved: Mapping[str, Any], source: str) -> Any:
     status = int(out.pop("status"))
     out.pop("t_stop")
     signals = {k: np.asarray(v) for k, v in out.items()}
-    return Result(t, signals, metrics, status, dumps_toml(resolved), "circuit", _status.CIRCUIT)
+    return Result(t, signals, metrics, status, dumps_toml(resolved), "circuit", CIRCUIT_STATUS)
 
 
 # numeric keys of a batch (ehcore::circuit_batch); ``pump.q_scale`` is a factor on the pump flow
@@ -378,11 +382,11 @@ def metric_names(resolved: Mapping[str, Any]) -> list[str]:
 def signal_names(resolved: Mapping[str, Any]) -> list[str]:
     """Signals of a run by one name each: ``q_pump``, ``p1``, per cylinder ``x_1``, ``p3_2``, …
     (``SIGNAL_i`` is column i - 1 of the result's ``SIGNAL``), with a rod ``z`` etc."""
-    names = list(_core.CIRCUIT_SCALAR_SIGNALS)
-    for s in _core.CIRCUIT_CYLINDER_SIGNALS:
+    names = list(CIRCUIT_SCALAR_SIGNALS)
+    for s in CIRCUIT_CYLINDER_SIGNALS:
         names += [f"{s}_{i}" for i in range(1, len(resolved["cylinder"]) + 1)]
     if "rod" in resolved:
-        names += list(_core.CIRCUIT_ROD_SIGNALS)
+        names += list(CIRCUIT_ROD_SIGNALS)
     return names
 
 
@@ -398,7 +402,7 @@ class CircuitModel(Model):
     """``circuit``: pump, valves, cylinders (and a rod); no controller, no noise."""
 
     name = "circuit"
-    statuses = _status.CIRCUIT
+    statuses = CIRCUIT_STATUS
     has_controller = False
     noisy = False
     noun = "circuit"
@@ -423,19 +427,19 @@ class CircuitModel(Model):
         keys, cols = batch_columns(sc.resolved, overrides)
         values = np.ascontiguousarray(np.column_stack(cols)) if cols else np.zeros((n, 0))
         try:
-            out = _core.simulate_circuit_batch(core_args(sc.resolved), keys, values, keep=keep,
+            out = simulate_circuit_batch(core_args(sc.resolved), keys, values, keep=keep,
                                                threads=threads, progress=progress)
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
         b = BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], list(out["names"]),
-                        tuple(_core.CIRCUIT_SCALAR_SIGNALS))
+                        tuple(CIRCUIT_SCALAR_SIGNALS))
         if keep:
             # per-cylinder signals (N, T, cylinders), like a single Result's (T, cylinders)
             tc = out["traj_cylinder"]
-            for i, name in enumerate(_core.CIRCUIT_CYLINDER_SIGNALS):
+            for i, name in enumerate(CIRCUIT_CYLINDER_SIGNALS):
                 b.trajectories[name] = tc[:, i]
             if out["traj_rod"] is not None:
-                for i, name in enumerate(_core.CIRCUIT_ROD_SIGNALS):
+                for i, name in enumerate(CIRCUIT_ROD_SIGNALS):
                     b.trajectories[name] = out["traj_rod"][:, i, :]
         return b
 
@@ -453,7 +457,7 @@ class CircuitModel(Model):
 
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         try:
-            return _core.circuit_guidance(sc.core_args())
+            return circuit_guidance(sc.core_args())
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
 

@@ -2,7 +2,7 @@
 same servo fed by a pump through a supply volume (``model = "pump-fed"``, the ``[pump]`` keys).
 
 Both share one schema (every key optional, the defaults reproduce the paper) and one core entry
-(``_core.simulate_servo_batch``); the core reads ``model`` to add the supply pressure state. The
+(``simulate_servo_batch``); the core reads ``model`` to add the supply pressure state. The
 controller's plant model (``[controller.model]``) defaults to the scenario's own plant, so a
 later ``replace(**{"plant.m": 12.0})`` or a batch override of ``plant.m`` perturbs the true plant
 while the controller keeps its nominal model, as in a robustness study.
@@ -15,24 +15,23 @@ import math
 import os
 import re
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
 
-from .. import _core
-from .. import status as _status
+from .._core import SERVO_METRICS as _CORE_METRICS
+from .._core import SERVO_NUMERIC_KEYS, servo_guidance, simulate_servo_batch, validate_servo
+from .._core import SERVO_SIGNALS as _CORE_SIGNALS
 from ..errors import ScenarioError
 from ..result import BatchResult, Result
 from ..schema import Bool, Num, Tbl, Text, Vec, resolve_section
-from .base import Model, columns, set_dotted
-
-if TYPE_CHECKING:
-    from ..scenario import Scenario
+from ..status import SERVO as SERVO_STATUS
+from .base import Model, Scenario, columns, set_dotted
 
 __all__ = ["PLANT_MODEL", "SERVO_METRICS", "SERVO_SCHEMA", "SERVO_SIGNALS", "ServoModel", "to_core"]
 
-SERVO_SIGNALS: tuple[str, ...] = tuple(_core.SERVO_SIGNALS)
-SERVO_METRICS: tuple[str, ...] = tuple(_core.SERVO_METRICS)
+SERVO_SIGNALS: tuple[str, ...] = tuple(_CORE_SIGNALS)
+SERVO_METRICS: tuple[str, ...] = tuple(_CORE_METRICS)
 _X0 = re.compile(r"plant\.x0_([123])")
 
 PLANT_MODEL = {
@@ -132,14 +131,14 @@ def to_core(resolved: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, st
 class ServoModel(Model):
     """``servo`` and ``pump-fed``: one class, two names (the core tells them apart)."""
 
-    statuses = _status.SERVO
+    statuses = SERVO_STATUS
 
     def __init__(self, name: str):
         self.name = name
 
     def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
         resolved = _resolve_servo(dict(raw), source)
-        msg = _core.validate_servo(*to_core(resolved))
+        msg = validate_servo(*to_core(resolved))
         if msg:
             raise ScenarioError(source, "", "", msg)
         return resolved
@@ -164,7 +163,7 @@ class ServoModel(Model):
 
     def run(self, sc: Scenario) -> Result:
         self.check_fits(sc, 1, True)
-        out = _core.simulate_servo_batch(*sc.core_args(), [], np.zeros((1, 0)), True, 1)
+        out = simulate_servo_batch(*sc.core_args(), [], np.zeros((1, 0)), True, 1)
         traj = out["traj"][0]
         signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS)}
         row = out["metrics"][0]
@@ -173,13 +172,13 @@ class ServoModel(Model):
 
     def batch(self, sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep: bool, threads: int | None,
               progress: Callable[[int], None] | None, first_index: int) -> BatchResult:
-        out = _core.simulate_servo_batch(*sc.core_args(), list(overrides), columns(overrides, n), keep, threads,
+        out = simulate_servo_batch(*sc.core_args(), list(overrides), columns(overrides, n), keep, threads,
                                          progress, None, int(first_index))
         return BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], SERVO_METRICS,
                            SERVO_SIGNALS)
 
     def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
-        return sorted(_core.SERVO_NUMERIC_KEYS)
+        return sorted(SERVO_NUMERIC_KEYS)
 
     def metric_names(self, resolved: Mapping[str, Any]) -> list[str]:
         return list(SERVO_METRICS)
@@ -188,7 +187,7 @@ class ServoModel(Model):
         return list(SERVO_SIGNALS)
 
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
-        return _core.servo_guidance(*sc.core_args())
+        return servo_guidance(*sc.core_args())
 
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         if _X0.fullmatch(key):

@@ -6,8 +6,9 @@ from typing import Any
 
 import numpy as np
 
-from .. import status as _status
 from ..models.servo import SERVO_METRICS
+from ..status import CIRCUIT as CIRCUIT_STATUS
+from ..status import SERVO as SERVO_STATUS
 from .spec import StudySpec
 
 NOT_SUMMARIZED = ("status", "t_stop")  # the outcome of a run, counted under Failures instead
@@ -16,14 +17,14 @@ RATIO_PERCENTILES = (50, 95)
 PAIRED_METRICS = ("rmse_e", "max_abs_e", "rms_u")  # compared sample by sample between controllers
 SUMMARY_METRICS = [m for m in SERVO_METRICS if m not in NOT_SUMMARIZED]
 # short names of the failure codes, from the one status table of each model
-STATUS_NAMES = _status.SERVO.failures()
+STATUS_NAMES = SERVO_STATUS.failures()
 
 
 def _g(x: float) -> str:
     return "—" if not np.isfinite(x) else f"{x:.4g}"
 
 
-CIRCUIT_STATUS_NAMES = _status.CIRCUIT.failures()
+CIRCUIT_STATUS_NAMES = CIRCUIT_STATUS.failures()
 
 
 def _varied_lines(spec: StudySpec, nothing: str) -> list[str]:
