@@ -10,12 +10,14 @@ import numpy as np
 from .result import Result
 from .stability import StabilityReport, check
 
+TIME_EPS = 1e-12  # a saved time within this of a window's end is inside it (grid round-off)
+
 
 def window(r: Result, t0: float = 0.0, t1: float | None = None) -> np.ndarray:
     t = r.t
-    m = t >= t0 - 1e-12
+    m = t >= t0 - TIME_EPS
     if t1 is not None:
-        m &= t <= t1 + 1e-12
+        m &= t <= t1 + TIME_EPS
     return m
 
 

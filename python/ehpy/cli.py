@@ -8,6 +8,9 @@ from pathlib import Path
 
 from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
+from .status import OK, OUT_OF_RANGE
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _scenario(arg: str, sets: list[str] | None = None):  # type: ignore[no-untyped-def]
@@ -41,7 +44,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot:
         sc.model_impl.plot(r, args.plot, title=sc.source)
         print(f"wrote {args.plot}")
-    return 0 if r.status in (0, 2) else 1
+    # a run that left the physical range still ran to a result worth reading
+    return EXIT_OK if r.status in (OK, OUT_OF_RANGE) else EXIT_FAILED
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -139,12 +143,12 @@ def main(argv: list[str] | None = None) -> int:
             return int(args.func(args) or 0)
     except ScenarioError as e:
         print(f"ehpy: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("ehpy: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except BrokenPipeError:
-        return 1
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

@@ -127,12 +127,25 @@ def _section(source: str, prefix: str, data: Any, schema: Mapping[str, Any], ext
     return out
 
 
+# relative tolerances of "on the time grid" (as the Rust core checks a breakpoint) and of
+# "t_end is a multiple of dt"; the most steps a run may take
+OFF_GRID_TOL = 1e-7
+MULTIPLE_TOL = 1e-6
+MAX_STEPS = 1e10
+
+
+def _e(x: float) -> str:
+    """1e10 rather than 1e+10."""
+    m, _, ex = f"{x:.0e}".partition("e")
+    return f"{m}e{int(ex)}"
+
+
 def off_grid(times: list[float], dt: float, t_end: float) -> float | None:
     """The first breakpoint in (0, t_end] that is not on the grid i·dt (as the Rust core checks)."""
     for t in times:
         if 0 < t <= t_end:
             k = t / dt
-            if abs(k - round(k)) > 1e-7 * max(abs(k), 1.0):
+            if abs(k - round(k)) > OFF_GRID_TOL * max(abs(k), 1.0):
                 return t
     return None
 
@@ -189,10 +202,10 @@ def _check_numerics(r: dict[str, Any], source: str) -> None:
     sim = r["sim"]
     dt, t_end = sim["dt"], sim["t_end"]
     n = t_end / dt
-    if abs(n - round(n)) > 1e-6 * max(n, 1.0) or round(n) < 1:
+    if abs(n - round(n)) > MULTIPLE_TOL * max(n, 1.0) or round(n) < 1:
         raise ScenarioError(source, "sim.t_end", t_end, f"must be a multiple of sim.dt = {dt!r}")
-    if round(n) > 1e10:
-        raise ScenarioError(source, "sim.dt", dt, f"gives {n:.3g} steps to t_end = {t_end!r}: at most 1e10")
+    if round(n) > MAX_STEPS:
+        raise ScenarioError(source, "sim.dt", dt, f"gives {n:.3g} steps to t_end = {t_end!r}: at most {_e(MAX_STEPS)}")
     tables = [("pump.flow", r["pump"]["flow"]), ("valve.area", r["valve"]["area"])]
     tables += [(f"cylinder[{i + 1}].area", c["area"]) for i, c in enumerate(r["cylinder"]) if "area" in c]
     for key, tb in tables:

@@ -8,6 +8,12 @@ from typing import Any
 import numpy as np
 
 SAMPLERS = ("random", "lhs", "sobol")
+OPEN_EPS = 2.0 ** -53  # samples stay this far inside (0, 1), where every inverse CDF is finite
+SEED_BITS = 52  # noise seeds are exact as float64
+# splitmix64 (Steele, Lea, Flood 2014): the golden-ratio increment and the two mixing multipliers
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
 
 
 def _qmc(cls: Any, d: int, seed: int) -> Any:
@@ -35,16 +41,16 @@ def sample_unit(sampler: str, n: int, d: int, seed: int) -> np.ndarray:
             u = _qmc(qmc.Sobol, d, seed).random(n)
     else:
         raise ValueError(f"sampler = {sampler!r}: must be one of {SAMPLERS}")
-    return np.clip(u, 2.0 ** -53, 1.0 - 2.0 ** -53)
+    return np.clip(u, OPEN_EPS, 1.0 - OPEN_EPS)
 
 
 def noise_seeds(seed: int, samples: np.ndarray) -> np.ndarray:
     """Per-sample noise seeds (splitmix64 of the study seed and the sample index, 52 bits so
     they are exact as floats); the same sample gets the same seed under every controller."""
     with np.errstate(over="ignore"):
-        x = np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) ^ np.asarray(samples, dtype=np.uint64)
-        z = x + np.uint64(0x9E3779B97F4A7C15)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        x = np.uint64(seed) * _GOLDEN ^ np.asarray(samples, dtype=np.uint64)
+        z = x + _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * _MIX1
+        z = (z ^ (z >> np.uint64(27))) * _MIX2
         z = z ^ (z >> np.uint64(31))
-    return (z >> np.uint64(12)).astype(np.float64)
+    return (z >> np.uint64(64 - SEED_BITS)).astype(np.float64)
