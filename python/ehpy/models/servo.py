@@ -163,7 +163,8 @@ class ServoModel(Model):
 
     def run(self, sc: Scenario) -> Result:
         self.check_fits(sc, 1, True)
-        out = simulate_servo_batch(*sc.core_args(), [], np.zeros((1, 0)), True, 1)
+        numbers, texts, tables = sc.core_args()
+        out = simulate_servo_batch(numbers, texts, tables, [], np.zeros((1, 0)), True, 1)
         traj = out["traj"][0]
         signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS)}
         row = out["metrics"][0]
@@ -172,8 +173,9 @@ class ServoModel(Model):
 
     def batch(self, sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep: bool, threads: int | None,
               progress: Callable[[int], None] | None, first_index: int) -> BatchResult:
-        out = simulate_servo_batch(*sc.core_args(), list(overrides), columns(overrides, n), keep, threads,
-                                         progress, None, int(first_index))
+        numbers, texts, tables = sc.core_args()
+        out = simulate_servo_batch(numbers, texts, tables, list(overrides), columns(overrides, n), keep, threads,
+                                   progress, None, int(first_index))
         return BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], SERVO_METRICS,
                            SERVO_SIGNALS)
 
@@ -187,7 +189,8 @@ class ServoModel(Model):
         return list(SERVO_SIGNALS)
 
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
-        return servo_guidance(*sc.core_args())
+        numbers, texts, tables = sc.core_args()
+        return servo_guidance(numbers, texts, tables)
 
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         if _X0.fullmatch(key):

@@ -3,7 +3,7 @@ with the same numbers either way."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Sequence
 from typing import Any, Callable
 
 from ..errors import ScenarioError
@@ -22,7 +22,7 @@ class LocalExecutor:
     def __init__(self, threads: int | None):
         self.threads = threads
 
-    def results(self, jobs: Sequence[Job], report: Callable[[int], None] | None) -> Iterator[dict[str, Any]]:
+    def results(self, jobs: Sequence[Job], report: Callable[[int], None] | None) -> Generator[dict[str, Any], None, None]:
         for job in jobs:
             yield chunks.run_chunk(*job, self.threads, report)
 
@@ -37,7 +37,7 @@ class DaskExecutor:
     def __init__(self, client: Any, threads: int | None):
         self.client, self.threads = client, threads
 
-    def results(self, jobs: Sequence[Job], report: Callable[[int], None] | None) -> Iterator[dict[str, Any]]:
+    def results(self, jobs: Sequence[Job], report: Callable[[int], None] | None) -> Generator[dict[str, Any], None, None]:
         from distributed import as_completed
         futures = []
         try:
