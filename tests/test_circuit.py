@@ -21,8 +21,8 @@ import ehpy
 import numpy as np
 import pytest
 import reference_circuit as rc
-from ehpy import circuit
 from ehpy.errors import ScenarioError
+from ehpy.models import circuit
 from scipy.integrate import cumulative_simpson
 
 SIGNALS = ("p1", "p2", "p3", "x", "v", "q")
