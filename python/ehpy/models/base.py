@@ -142,6 +142,14 @@ class Model:
         """Signals a study keeps when its ``[output] signals`` names none."""
         return self.envelope_signals(resolved)
 
+    def headline_metrics(self, resolved: Mapping[str, Any]) -> list[str]:
+        """The metrics a study's ECDF and scatter figures show."""
+        raise NotImplementedError
+
+    # which of the study figure sets of ehpy.plots.study: "controllers" (one panel per controller,
+    # paired) or "signals" (one panel per envelope signal)
+    study_figures: str = "controllers"
+
     def changes_grid(self, key: str) -> bool:
         """Whether a batch override of key changes the time grid (then a study keeps metrics only)."""
         return False

@@ -419,6 +419,7 @@ class CircuitModel(Model):
     has_controller = False
     noisy = False
     noun = "circuit"
+    study_figures = "signals"
     # changes_grid: a circuit batch varies no grid key (sim.t_skip only selects samples)
 
     def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
@@ -483,6 +484,10 @@ class CircuitModel(Model):
     def envelope_signals(self, resolved: Mapping[str, Any]) -> list[str]:
         # p1 and the first cylinder's x (the rod's z)
         return ["p1", "z" if "rod" in resolved else "x_1"]
+
+    def headline_metrics(self, resolved: Mapping[str, Any]) -> list[str]:
+        # peak pump pressure and peak travel
+        return ["max_p1", "max_z" if "rod" in resolved else "max_x_1"]
 
     def plot(self, r: Result, path: str | os.PathLike[str], title: str | None = None) -> None:
         from ..plots.circuit import plot_circuit  # matplotlib only when a figure is drawn

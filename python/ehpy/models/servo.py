@@ -222,6 +222,9 @@ class ServoModel(Model):
     def study_signals(self, resolved: Mapping[str, Any]) -> list[str]:
         return ["e", "u"]
 
+    def headline_metrics(self, resolved: Mapping[str, Any]) -> list[str]:
+        return ["rmse_e", "max_abs_e"]
+
     def changes_grid(self, key: str) -> bool:
         return key.startswith("sim.") or key == "controller.levant_order"
 

@@ -38,11 +38,7 @@ def _colors(names: list[str]) -> dict[str, Any]:
 
 def plot_all(df: Any, spec: Any, envelope: Mapping[str, Any], outdir: Path) -> list[Path]:
     """Writes envelope.png (when bands exist), ecdf.png and scatter.png (when keys vary)."""
-    if not spec.model.has_controller:
-        plots = (plot_envelope_circuit, plot_ecdf_circuit, plot_scatter_circuit, "signals")
-    else:
-        plots = (plot_envelope, plot_ecdf, plot_scatter, "bands")
-    envelope_plot, ecdf_plot, scatter_plot, bands = plots
+    envelope_plot, ecdf_plot, scatter_plot, bands = FIGURE_SETS[spec.model.study_figures]
     out = []
     if envelope.get(bands):
         out.append(envelope_plot(spec, envelope, outdir / "envelope.png"))
@@ -86,11 +82,11 @@ def plot_envelope(spec: Any, envelope: Mapping[str, Any], path: Path) -> Path:
 
 
 def plot_ecdf(df: Any, spec: Any, path: Path) -> Path:
-    """Empirical CDFs of rmse_e and max_abs_e per controller (successful runs)."""
+    """Empirical CDFs of the headline metrics (servo: rmse_e and max_abs_e) per controller (successful runs)."""
     col = _colors(spec.controllers)
     fig = _figure(10.0, 4.0)
     axes = fig.subplots(1, 2)
-    for ax, m in zip(axes, ("rmse_e", "max_abs_e")):
+    for ax, m in zip(axes, spec.model.headline_metrics(spec.scenario.resolved)):
         for c in spec.controllers:
             rows = df[df["controller"] == c]
             v = rows.loc[rows["status"] == 0, m].to_numpy(dtype=float)
@@ -155,8 +151,8 @@ def _unit(name: str) -> tuple[float, str]:
 
 
 def circuit_metrics(spec: Any) -> list[str]:
-    """The two metrics the ECDF and scatter plots show: peak pump pressure and peak travel."""
-    return ["max_p1", "max_z" if "rod" in spec.scenario.resolved else "max_x_1"]
+    """The two metrics the ECDF and scatter plots show (the model's headline metrics)."""
+    return spec.model.headline_metrics(spec.scenario.resolved)
 
 
 def plot_envelope_circuit(spec: Any, envelope: Mapping[str, Any], path: Path) -> Path:
@@ -229,3 +225,11 @@ def plot_scatter_circuit(df: Any, spec: Any, path: Path) -> Path:
             ax.set_visible(False)
     fig.suptitle(f"{spec.name}: {', '.join(metrics)} against the sampled parameters", fontsize=10)
     return _save(fig, path)
+
+
+# the figure sets a model picks by name (``Model.study_figures``): envelope, ECDF and scatter
+# figures, and the envelope entry that holds their bands
+FIGURE_SETS: dict[str, tuple[Any, Any, Any, str]] = {
+    "controllers": (plot_envelope, plot_ecdf, plot_scatter, "bands"),
+    "signals": (plot_envelope_circuit, plot_ecdf_circuit, plot_scatter_circuit, "signals"),
+}
