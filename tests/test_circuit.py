@@ -21,8 +21,8 @@ import ehpy
 import numpy as np
 import pytest
 import reference_circuit as rc
-from ehpy import circuit
 from ehpy.errors import ScenarioError
+from ehpy.models import circuit
 from scipy.integrate import cumulative_simpson
 
 SIGNALS = ("p1", "p2", "p3", "x", "v", "q")
@@ -323,7 +323,7 @@ def test_cli_bad_circuit_input_exits_2(tmp_path, capsys):
 
 
 def test_figures(tmp_path):
-    from ehpy.figures_circuit import fig5_hydcyl, fig6_hydcyl4, plot_circuit
+    from ehpy.plots.circuit import fig5_hydcyl, fig6_hydcyl4, plot_circuit
     fig5_hydcyl(_run("hydcyl"), tmp_path / "f5.png")
     fig6_hydcyl4(_run("hydcyl4"), tmp_path / "f6.png")
     plot_circuit(_run("hydrod", **{"sim.t_end": 0.02}), tmp_path / "rod.png")

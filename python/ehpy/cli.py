@@ -6,15 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
+from .status import OK, OUT_OF_RANGE
 
-
-def _parse_value(text: str) -> object:
-    import tomllib
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _scenario(arg: str, sets: list[str] | None = None):  # type: ignore[no-untyped-def]
@@ -46,14 +42,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         r.save(args.out)
         print(f"wrote {args.out}")
     if args.plot:
-        if sc.model == "circuit":
-            from .figures_circuit import plot_circuit
-            plot_circuit(r, args.plot)
-        else:
-            from .plots import plot_servo
-            plot_servo(r, args.plot, title=sc.source)
+        sc.model_impl.plot(r, args.plot, title=sc.source)
         print(f"wrote {args.plot}")
-    return 0 if r.status in (0, 2) else 1
+    # a run that left the physical range still ran to a result worth reading
+    return EXIT_OK if r.status in (OK, OUT_OF_RANGE) else EXIT_FAILED
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -72,7 +64,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def cmd_stability(args: argparse.Namespace) -> int:
     from .stability import check
     sc = _scenario(args.scenario, args.set)
-    if sc.model == "circuit":
+    if not sc.model_impl.has_controller:
         # no controller: the step-size guidance is all there is to check
         from .guidance import guidance_lines
         print(f"{sc.source}:")
@@ -151,12 +143,12 @@ def main(argv: list[str] | None = None) -> int:
             return int(args.func(args) or 0)
     except ScenarioError as e:
         print(f"ehpy: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("ehpy: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except BrokenPipeError:
-        return 1
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

@@ -25,11 +25,13 @@ the base scenario itself is unstable.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ScenarioError
+from .scenario import Scenario
 
 __all__ = ["Guidance", "Mode", "StepSizeWarning", "check", "enforce", "guidance_lines"]
 
@@ -144,30 +146,20 @@ class Guidance:
         return out
 
 
-def _as_scenario(scenario: Any) -> Any:
-    from .scenario import Scenario
+def _as_scenario(scenario: Any) -> Scenario:
     if isinstance(scenario, Scenario):
         return scenario
-    import os
     return Scenario.from_arg(os.fspath(scenario))
 
 
 def check(scenario: Any) -> Guidance:
     """The guidance for a scenario (a :class:`ehpy.Scenario`, a file path or a built-in name)."""
-    from . import _core
     sc = _as_scenario(scenario)
     cached = sc.__dict__.get("_guidance")
     if cached is not None:
         return cached
     sim = sc.resolved["sim"]
-    if sc.model == "circuit":
-        from . import circuit
-        try:
-            g = _core.circuit_guidance(circuit.core_args(sc.resolved))
-        except ValueError as e:
-            raise ScenarioError(sc.source, "", "", str(e)) from None
-    else:
-        g = _core.servo_guidance(*sc.core_args())
+    g = sc.model_impl.guidance(sc)
     modes = [Mode(str(n), float(mag), str(kind), float(z), None if p is None else float(p))
              for n, mag, kind, z, p in g["modes"]]
     limits = {str(k): (float(v[0]), None if v[1] is None else int(v[1])) for k, v in g["limits"].items()}
