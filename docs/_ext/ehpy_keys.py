@@ -22,8 +22,8 @@ SECTIONS_LISTED = {"circuit": {"cylinder": "cylinder[i]"}}
 
 def load_schemas() -> dict[str, Mapping[str, Any]]:
     """{model family: schema}; the only import of the package's schema locations."""
-    from ehpy.circuit import SCHEMA, VALVE_KEYS
-    from ehpy.scenario import SERVO_SCHEMA
+    from ehpy.models.circuit import SCHEMA, VALVE_KEYS
+    from ehpy.models.servo import SERVO_SCHEMA
 
     circuit = dict(SCHEMA)
     # a [[cylinder]] table may carry its own valve keys (else the [valve] ones)
