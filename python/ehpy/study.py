@@ -106,7 +106,8 @@ DEFAULT_CHUNK = 128
 DEFAULT_ENVELOPE = 64
 DEFAULT_POINTS = 1000          # default trajectory stride keeps at most this many intervals
 DEFAULT_SIGNALS = ("e", "u")
-TOP_KEYS = ("scenario", "n", "seed", "sampler", "controllers", "chunk_size", "set", "vary", "output")
+TOP_KEYS = ("scenario", "n", "seed", "sampler", "controllers", "chunk_size", "set", "vary", "output",
+            "sensitivity", "tune")
 OUTPUT_KEYS = ("keep", "stride", "signals", "envelope", "plots")
 INTEGER_KEYS = ("sim.save_every", "controller.levant_order", "noise.seed")
 GRID_KEYS_PREFIX = "sim."      # with controller.levant_order: per-run overrides change the time grid
@@ -449,6 +450,8 @@ class StudySpec:
     plots: bool
     chunk_size: int | None
     scenarios: dict[str, Scenario] = field(default_factory=dict)
+    sensitivity: Any = None     # ehpy.gsa.Design: its design replaces the sampler
+    tune: Any = None            # the raw [tune] table, read by ehpy.tuning
     _hash: str = ""
 
     @property
@@ -498,6 +501,8 @@ class StudySpec:
         return out
 
     def unit_samples(self) -> np.ndarray:
+        if self.sensitivity is not None:
+            return self.sensitivity.unit_design()
         return sample_unit(self.sampler, self.n, len(self.vary), self.seed)
 
     def samples(self) -> np.ndarray:
@@ -513,7 +518,8 @@ class StudySpec:
                 "controllers": self.controllers, "vary": [d.to_json() for d in self.vary], "keep": self.keep,
                 "stride": self.stride if self.keep == "trajectories" else None,
                 "signals": self.signals if self.keep == "trajectories" else None,
-                "scenarios": self.run_texts(self.keep == "trajectories")}
+                "scenarios": self.run_texts(self.keep == "trajectories"),
+                **({"sensitivity": self.sensitivity.identity()} if self.sensitivity is not None else {})}
 
     def hash(self) -> str:
         if not self._hash:
@@ -671,6 +677,10 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
                       envelope=envelope, plots=plots, chunk_size=chunk)
     for c in ctl:
         spec_.scenarios[c] = sc if circ else sc.replace(**{"controller.kind": c})
+    spec_.tune = raw.get("tune")
+    if "sensitivity" in raw:  # hook: the method's design replaces the sampler (spec_.n becomes its rows)
+        from . import gsa
+        gsa.attach(spec_, raw["sensitivity"])
     if n * max(1, len(vary)) * 8 * 4 > _available_bytes():
         raise ScenarioError(source, "n", n, "the samples alone would not fit in memory")
     if keep == "trajectories":
@@ -1050,6 +1060,9 @@ def _run(spec: StudySpec, paths: StudyPaths, chunks: Path, values: np.ndarray, d
     if spec.plots:
         from . import study_plots
         paths.plots = study_plots.plot_all(df, spec, envelope, paths.dir)
+    if spec.sensitivity is not None:  # hook: indices from the finished metric table
+        from . import gsa
+        gsa.after_study(df, spec, paths)
     return Study(spec, df, summary, paths, runs, time.perf_counter() - t0)
 
 
