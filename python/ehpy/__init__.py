@@ -23,8 +23,10 @@ __all__ = [
     "ScenarioError",
     "__version__",
     "montecarlo",
+    "sensitivity",
     "simulate",
     "simulate_batch",
+    "tune",
 ]
 
 
@@ -32,3 +34,15 @@ def montecarlo(study: Any, client: Any = None, progress: bool = True, **kwargs: 
     """Runs a Monte-Carlo study file (SPEC §8.6); see ``ehpy.study.run_study``."""
     from .study import run_study
     return run_study(study, client=client, progress=progress, **kwargs)
+
+
+def sensitivity(study: Any, *args: Any, **kwargs: Any) -> Any:
+    """Global sensitivity indices of a study (``[sensitivity]``) as a DataFrame; see ``ehpy.gsa.sensitivity``."""
+    from .gsa import sensitivity as run
+    return run(study, *args, **kwargs)
+
+
+def tune(study: Any, *args: Any, **kwargs: Any) -> Any:
+    """Robust gain tuning of a study's ``[tune]`` keys (CMA-ES); see ``ehpy.tuning.tune``."""
+    from .tuning import tune as run
+    return run(study, *args, **kwargs)

@@ -120,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.set_defaults(func=cmd_stability)
 
-    for mod, fn in (("study", "add_montecarlo_parser"), ("reproduce", "add_reproduce_parser")):
+    for mod, fn in (("study", "add_montecarlo_parser"), ("reproduce", "add_reproduce_parser"),
+                    ("tuning", "add_parser")):
         try:
             module = __import__(f"ehpy.{mod}", fromlist=[fn])
         except ImportError:

@@ -38,6 +38,7 @@ paper's scenario has no noise.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -368,12 +369,11 @@ def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bo
             raise ValueError("this study has no [sensitivity] table: its sample is not a sensitivity design")
         return analyze(study.metrics, study.spec)[0]
     if table or not isinstance(study, study_mod.StudySpec):
-        raw = _raw(study)
-        if table:
-            raw["sensitivity"] = {**raw.get("sensitivity", {}), **table}
-        elif "sensitivity" not in raw:
-            raw["sensitivity"] = {}
-        spec = study_mod._parse_study(raw, *_where(study))
+        raw, source = _raw(study)
+        raw["sensitivity"] = {**raw.get("sensitivity", {}), **table}
+        spec = study_mod.load_study(raw, source=source)
+        if not isinstance(study, Mapping):
+            spec.name = Path(os.fspath(study)).stem
     else:
         spec = study
     st = study_mod.run_study(spec, out=out, client=client, progress=progress, threads=threads, resume=resume,
@@ -382,12 +382,12 @@ def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bo
     return pd.read_parquet(Path(st.out.dir) / "sensitivity.parquet")
 
 
-def _raw(study: Any) -> dict[str, Any]:
-    """The contents of a study given as a dict, a file or a built-in name."""
-    import os
+def _raw(study: Any) -> tuple[dict[str, Any], str]:
+    """The contents of a study given as a dict, a file or a built-in name, with a relative
+    scenario path made absolute (the contents are then parsed away from the file)."""
     import sys
     if isinstance(study, Mapping):
-        return dict(study)
+        return dict(study), "<study>"
     if sys.version_info >= (3, 11):
         import tomllib
     else:  # pragma: no cover
@@ -398,27 +398,20 @@ def _raw(study: Any) -> dict[str, Any]:
     arg = os.fspath(study)
     p = Path(arg)
     if p.is_file():
-        text = p.read_text()
+        text, source = p.read_text(), arg
     elif arg in builtin_study_names():
-        text = resources.files("ehpy").joinpath("studies", f"{arg}.toml").read_text()
+        text, source = resources.files("ehpy").joinpath("studies", f"{arg}.toml").read_text(), f"builtin:{arg}"
     else:
         raise ScenarioError(arg, "", "", "no such study file; built-in studies: " + ", ".join(builtin_study_names()))
     try:
-        return tomllib.loads(text)
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(arg, "", "", f"TOML syntax error: {e}") from None
-
-
-def _where(study: Any) -> tuple[str, Path, str]:
-    """(source, base directory, name) of a study argument, as load_study would name it."""
-    import os
-    if isinstance(study, Mapping):
-        return "<study>", Path.cwd(), "study"
-    arg = os.fspath(study)
-    p = Path(arg)
-    if p.is_file():
-        return arg, p.resolve().parent, p.stem
-    return f"builtin:{arg}", Path.cwd(), arg
+    sarg = raw.get("scenario")
+    if p.is_file() and isinstance(sarg, str) and (sarg.endswith(".toml") or "/" in sarg) \
+            and not Path(sarg).is_absolute():
+        raw["scenario"] = str(p.resolve().parent / sarg)
+    return raw, source
 
 
 def ranked(table: Any, controller: str, metric: str, by: str = "ST") -> list[str]:
