@@ -197,7 +197,7 @@ def analyze(df: Any, spec: Any) -> tuple[Any, dict[str, Any]]:
         bad = np.zeros(len(sub), dtype=bool)
         for m in des.metrics:
             bad |= _failed(sub, m)
-        extras["failures"][c] = {"runs": int(len(sub)), "failed": int(bad.sum()),
+        extras["failures"][c] = {"runs": len(sub), "failed": int(bad.sum()),
                                  "status": {int(k): int((st == k).sum()) for k in np.unique(st) if k != 0},
                                  "non_finite": int((bad & (st == 0)).sum())}
         for m in des.metrics:
@@ -212,7 +212,7 @@ def analyze(df: Any, spec: Any) -> tuple[Any, dict[str, Any]]:
                 cols = SOBOL_COLUMNS if des.method == "sobol" else MORRIS_COLUMNS
                 for col in cols:
                     row[col] = float(res[col][j]) if res is not None else math.nan
-                row["runs"] = int(len(sub))
+                row["runs"] = len(sub)
                 row["failed"] = int(bad.sum())
                 rows.append(row)
     return pd.DataFrame(rows), extras
@@ -420,5 +420,14 @@ def ranked(table: Any, controller: str, metric: str, by: str = "ST") -> list[str
     return list(sub.sort_values(by, ascending=False)["key"])
 
 
-__all__: Sequence[str] = ("Design", "analyze", "after_study", "attach", "parse", "plot_indices", "ranked",
-                          "report", "sensitivity")
+__all__: Sequence[str] = (
+    "Design",
+    "after_study",
+    "analyze",
+    "attach",
+    "parse",
+    "plot_indices",
+    "ranked",
+    "report",
+    "sensitivity",
+)

@@ -183,7 +183,7 @@ def parse(spec: Any) -> TuneSpec:
             raise ScenarioError(source, where, b, "must have low < high")
         for v in (lo, hi):
             try:
-                sc.replace(**{k: v}).resolved
+                _ = sc.replace(**{k: v}).resolved
             except ScenarioError as e:
                 raise ScenarioError(source, where, b, f"bound {v:g} is not a valid {k} ({e.allowed})") from None
         keys.append(TuneKey(k, lo, hi, lo > 0 and hi / lo >= LOG_DECADES))
@@ -254,7 +254,7 @@ def statistic(values: np.ndarray, stat: str, axis: int = -1) -> np.ndarray:
         return v[..., n - k:].mean(axis=-1)
     q = {"p50": 0.5, "p95": 0.95}[stat]
     h = (n - 1) * q
-    lo, hi = int(math.floor(h)), int(math.ceil(h))
+    lo, hi = math.floor(h), math.ceil(h)
     a, b = v[..., lo], v[..., hi]
     g = h - lo
     with np.errstate(invalid="ignore"):
@@ -385,8 +385,8 @@ def _write_json(path: Path, data: Mapping[str, Any]) -> None:
 
 def _new_es(ts: TuneSpec) -> Any:
     import cma
-    d = len(ts.keys)
-    x0 = [tk.unit(ts.start[tk.key]) for tk in ts.keys]
+    d = max(2, len(ts.keys))  # CMA-ES needs two dimensions: one key gets an idle second one
+    x0 = [tk.unit(ts.start[tk.key]) for tk in ts.keys] + [0.5] * (d - len(ts.keys))
     opts = {"bounds": [[0.0] * d, [1.0] * d], "popsize": ts.popsize, "seed": ts.seed + 1, "verbose": -9,
             "maxfevals": ts.budget, "tolfun": 0.0, "tolfunhist": 0.0, "tolflatfitness": 10 ** 9}
     return cma.CMAEvolutionStrategy(x0, ts.sigma0, opts)
