@@ -189,3 +189,14 @@ def test_bad_sensitivity_tables_are_refused(tmp_path, sens, key):
 def test_builtin_sensitivity_study_validates():
     spec = st.load_study("sensitivity")
     assert spec.sensitivity is not None and spec.n == spec.sensitivity.rows
+
+
+def test_dask_cluster_gives_the_local_indices(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    d = sens_study(n=4, method="morris")
+    local = run(d, tmp_path, "local", chunk_size=5)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        remote = run(d, tmp_path, "remote", client=cluster.scheduler_address, chunk_size=5)
+    pd.testing.assert_frame_equal(pd.read_parquet(remote.out.dir / "sensitivity.parquet"),
+                                  pd.read_parquet(local.out.dir / "sensitivity.parquet"), check_exact=True)
