@@ -142,6 +142,9 @@ def _run(spec: StudySpec, paths: StudyPaths, chunks: Path, values: np.ndarray, d
     if spec.plots:
         from ..plots import study as study_plots  # matplotlib only when drawing
         paths.plots = study_plots.plot_all(df, spec, envelope, paths.dir)
+    if spec.sensitivity is not None:  # indices from the finished metric table
+        from . import sensitivity
+        sensitivity.after_study(df, spec, paths)
     return Study(spec, df, summary, paths, runs, time.perf_counter() - t0)
 
 

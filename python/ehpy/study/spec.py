@@ -38,7 +38,8 @@ DEFAULT_POINTS = 1000          # default trajectory stride keeps at most this ma
 
 
 
-TOP_KEYS = ("scenario", "n", "seed", "sampler", "controllers", "chunk_size", "set", "vary", "output")
+TOP_KEYS = ("scenario", "n", "seed", "sampler", "controllers", "chunk_size", "set", "vary", "output",
+            "sensitivity", "tune")
 
 
 OUTPUT_KEYS = ("keep", "stride", "signals", "envelope", "plots")
@@ -95,6 +96,8 @@ class StudySpec:
     plots: bool
     chunk_size: int | None
     scenarios: dict[str, Scenario] = field(default_factory=dict)
+    sensitivity: Any = None     # study.sensitivity.Design: its design replaces the sampler
+    tune: Any = None            # the raw [tune] table, read by study.tuning
     _hash: str = ""
 
     @property
@@ -144,6 +147,8 @@ class StudySpec:
         return out
 
     def unit_samples(self) -> np.ndarray:
+        if self.sensitivity is not None:
+            return self.sensitivity.unit_design()
         return sample_unit(self.sampler, self.n, len(self.vary), self.seed)
 
     def samples(self) -> np.ndarray:
@@ -158,7 +163,8 @@ class StudySpec:
                 "controllers": self.controllers, "vary": [d.to_json() for d in self.vary], "keep": self.keep,
                 "stride": self.stride if self.keep == "trajectories" else None,
                 "signals": self.signals if self.keep == "trajectories" else None,
-                "scenarios": self.run_texts(self.keep == "trajectories")}
+                "scenarios": self.run_texts(self.keep == "trajectories"),
+                **({"sensitivity": self.sensitivity.identity()} if self.sensitivity is not None else {})}
 
     def hash(self) -> str:
         if not self._hash:
@@ -301,6 +307,10 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
                       envelope=envelope, plots=plots, chunk_size=chunk)
     for c in ctl:
         spec_.scenarios[c] = sc.replace(**{"controller.kind": c}) if model.has_controller else sc
+    spec_.tune = raw.get("tune")
+    if "sensitivity" in raw:  # the method's design replaces the sampler (spec_.n becomes its rows)
+        from . import sensitivity
+        sensitivity.attach(spec_, raw["sensitivity"])
     if n * max(1, len(vary)) * _BYTES * SAMPLE_COPIES > available_bytes():
         raise ScenarioError(source, "n", n, "the samples alone would not fit in memory")
     if keep == "trajectories":
