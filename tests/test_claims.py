@@ -16,12 +16,11 @@ import textwrap
 import time
 from pathlib import Path
 
+import ehpy
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import minimize
-
-import ehpy
 
 PKG = Path(ehpy.__file__).resolve().parent
 
@@ -33,7 +32,7 @@ def _env() -> dict[str, str]:
 
 
 def _ehpy_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ehpy", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "ehpy", *args], check=False, capture_output=True, text=True,
                           timeout=timeout, env=_env())
 
 
@@ -292,7 +291,7 @@ def _pump_fed_reference(t_eval):
         sel = (t_eval >= a) & (t_eval <= bnd)
         out[:, sel] = sol.sol(t_eval[sel])
         s = sol.y[:, -1]
-    x1, x2, x3, p1 = out
+    x1, _x2, x3, p1 = out
     xv = kv * np.minimum(t_eval / 0.05, 1.0)
     qs = cd * w * np.abs(xv) * np.sqrt(np.maximum(p1 - np.where(xv >= 0, 1, -1) * x3, 0.0) / rho)
     return x1, x3, p1, qs
