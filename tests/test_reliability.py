@@ -24,6 +24,7 @@ from ehpy.errors import ScenarioError
 
 PKG = Path(ehpy.__file__).resolve().parent
 LIMIT = 20.0  # seconds a child may take (validation answers in well under one)
+HANG_LIMIT = 10.0  # for the hang reproducers (all run at once)
 
 
 def _env() -> dict[str, str]:
@@ -82,7 +83,8 @@ def hang_results():
     # all children at once: a hang costs the suite one time limit, not one per case
     def one(case):
         cmd, sc, s = case
-        return cli(cmd, sc, "--set", s, "--set", "sim.t_end=0.6") if sc == "paper" else cli(cmd, sc, "--set", s)
+        extra = ["--set", "sim.t_end=0.6"] if sc == "paper" else []
+        return cli(cmd, sc, "--set", s, *extra, timeout=HANG_LIMIT)
     with ThreadPoolExecutor(len(HANG_CASES)) as ex:
         return dict(zip(HANG_CASES, ex.map(one, HANG_CASES)))
 
