@@ -434,3 +434,17 @@ def test_forced_p_only_pid_tracks_like_the_continuous_loop():
     r = ehpy.simulate(sc)
     cont = ehpy.simulate(sc.replace(**{"sim.control_period": 0.0}))
     assert r.status == 0 and abs(r.metrics["rmse_e"] - cont.metrics["rmse_e"]) < 0.05 * cont.metrics["rmse_e"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 17: a study varying sim.t_skip past t_end reports status 0 with NaN")
+def test_study_t_skip_past_t_end_not_ok(tmp_path):
+    text = STUDY_VARY.format(key="sim.t_skip", values="[0.05, 0.5]").replace('"sim.t_skip" = 0.1\n', "")
+    (tmp_path / "s.toml").write_text(text)
+    rc, _out, err, _ = cli("montecarlo", "s.toml", "--out", "o", cwd=str(tmp_path))
+    assert "Traceback" not in err
+    if rc == 2:
+        return  # refused as bad input: fine
+    import pandas as pd
+    df = pd.read_parquet(tmp_path / "o" / "metrics.parquet")
+    late = df[df["sim.t_skip"] >= 0.3]
+    assert len(late) > 0 and (late["status"] != 0).all(), late[["sim.t_skip", "status", "rmse_e"]]
