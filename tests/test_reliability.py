@@ -448,3 +448,17 @@ def test_study_t_skip_past_t_end_not_ok(tmp_path):
     df = pd.read_parquet(tmp_path / "o" / "metrics.parquet")
     late = df[df["sim.t_skip"] >= 0.3]
     assert len(late) > 0 and (late["status"] != 0).all(), late[["sim.t_skip", "status", "rmse_e"]]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 17: temporaries a kill -9 leaves in a study folder survive --resume")
+def test_resume_cleans_temporaries_of_a_killed_study(tmp_path):
+    (tmp_path / "s.toml").write_text(STUDY_VARY.format(key="plant.m", values="[9.0, 10.0]")
+                                     .replace("plots = false", "plots = true"))
+    rc, _, err, _ = cli("montecarlo", "s.toml", "--out", "o", cwd=str(tmp_path))
+    assert rc == 0, err
+    # what a kill -9 during the plot's atomic write leaves: a 0-byte temporary beside the plot
+    (tmp_path / "o" / ".ecdf.png.k9x1y2z3.png").write_bytes(b"")
+    rc, _, err, _ = cli("montecarlo", "s.toml", "--out", "o", "--resume", cwd=str(tmp_path))
+    assert rc == 0, err
+    left = [f.name for f in (tmp_path / "o").rglob(".*")]
+    assert left == [], left
