@@ -462,3 +462,27 @@ def test_resume_cleans_temporaries_of_a_killed_study(tmp_path):
     assert rc == 0, err
     left = [f.name for f in (tmp_path / "o").rglob(".*")]
     assert left == [], left
+
+
+@pytest.mark.xfail(strict=True, reason="issue 17: no lock: a second study (here --resume) runs into a folder "
+                                       "another study is writing")
+def test_second_study_into_a_busy_out_is_refused(tmp_path):
+    text = STUDY_VARY.format(key="plant.m", values="[9.0, 10.0, 11.0]").replace("n = 4", "n = 120") \
+        .replace('"sim.t_end" = 0.3', '"sim.t_end" = 1.0')
+    (tmp_path / "s.toml").write_text(text)
+    a = subprocess.Popen([sys.executable, "-m", "ehpy", "montecarlo", "s.toml", "--out", "o", "--chunk-size", "4",
+                          "--threads", "1"], cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        t0 = time.monotonic()
+        while not (tmp_path / "o" / "study.json").exists() and a.poll() is None and time.monotonic() - t0 < 60:
+            time.sleep(0.02)
+        assert a.poll() is None, "the first study ended before the second started"
+        rc, _, err, _ = cli("montecarlo", "s.toml", "--out", "o", "--resume", "--threads", "1", cwd=str(tmp_path))
+        busy = a.poll() is None
+        assert busy, "the first study ended while the second ran: the test needs a longer study"
+        assert rc == 2 and "Traceback" not in err, (rc, err[-800:])
+    finally:
+        if a.poll() is None:
+            os.killpg(a.pid, signal.SIGKILL)
+        a.wait()
