@@ -147,14 +147,21 @@ class Worker:
             self.p.wait()
         self.p = None
 
+    def _send(self, case: dict):
+        self.p.stdin.write(json.dumps(case) + "\n")
+        self.p.stdin.flush()
+
     def ask(self, case: dict, limit: float) -> dict | None:
         """The worker's answer, or None when it did not answer within `limit` (then restarted)."""
         if self.p is None or self.p.poll() is not None:
             self.start()
+            # the imports of a fresh worker do not count against the case's limit
+            self._send({"op": "replace", "base": "paper", "changes": {}})
+            if not select.select([self.p.stdout], [], [], 120.0)[0] or not self.p.stdout.readline():
+                self.stop()
+                return {"traceback": "the worker did not start"}
         self.counter += 1
-        case = {**case, "i": self.counter}
-        self.p.stdin.write(json.dumps(case) + "\n")
-        self.p.stdin.flush()
+        self._send({**case, "i": self.counter})
         ready, _, _ = select.select([self.p.stdout], [], [], limit)
         if not ready:
             self.stop()
