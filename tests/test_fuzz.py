@@ -234,9 +234,12 @@ def number_for(nominal: float):
         st.sampled_from([0.0, -0.0, 1, -1, math.nan, math.inf, -math.inf]),
     ]
     if WAIT_ON_BALANCE_HANG:
-        parts.append(st.floats(-1e40, 1e40).filter(lambda v: not is_extreme(v)))
+        # within 6 decades of the nominal value (plant.ctl = 1e40 with a control period, 54 decades
+        # off, hangs as well)
+        parts.append(st.floats(-6, 6).map(lambda e: scale * 10 ** e))
     else:
-        parts += [st.sampled_from(EXTREME), st.floats(allow_nan=True, allow_infinity=True)]
+        parts += [st.sampled_from(EXTREME), st.floats(allow_nan=True, allow_infinity=True),
+                  st.floats(-60, 60).map(lambda e: scale * 10 ** e)]
     return st.one_of(*parts)
 
 

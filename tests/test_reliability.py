@@ -74,6 +74,7 @@ def assert_one_line_answer(rc, out, err, allowed=(0, 2, 3)):
 
 HANG_SETS = ["controller.k1=1e300", "plant.w=5e-324", "controller.model.ap=5e-324", "controller.model.m=1.7e308",
              "controller.eps=1.7e308", "reference.amplitude=-1.7e308", "sim.control_period=1e50"]
+HANG_SETS.append("plant.ctl=1e40 sim.control_period=1e-4")  # found by the fuzz suite (a sampled loop)
 HANG_CASES = ([("simulate", "paper", s) for s in HANG_SETS] + [("simulate", "hydrod", "rod.length=1e300")]
               + [("stability", "paper", s) for s in ("controller.k1=1e300", "plant.w=5e-324")])
 
@@ -83,8 +84,8 @@ def hang_results():
     # all children at once: a hang costs the suite one time limit, not one per case
     def one(case):
         cmd, sc, s = case
-        extra = ["--set", "sim.t_end=0.6"] if sc == "paper" else []
-        return cli(cmd, sc, "--set", s, *extra, timeout=HANG_LIMIT)
+        sets = [a for kv in s.split() + (["sim.t_end=0.6"] if sc == "paper" else []) for a in ("--set", kv)]
+        return cli(cmd, sc, *sets, timeout=HANG_LIMIT)
     with ThreadPoolExecutor(len(HANG_CASES)) as ex:
         return dict(zip(HANG_CASES, ex.map(one, HANG_CASES)))
 
