@@ -61,7 +61,7 @@ def paper(**changes):
 
 
 def assert_one_line_answer(rc, out, err, allowed=(0, 2, 3)):
-    assert rc is not None, f"no answer within {LIMIT} s (killed)"
+    assert rc is not None, "no answer within the time limit (killed)"
     assert "Traceback" not in err, err[-2000:]
     assert rc in allowed, (rc, err[-1000:])
     if rc == 2:
