@@ -33,7 +33,7 @@ settings.register_profile("long", max_examples=3300, deadline=None, database=Non
                           suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 PROFILE = os.environ.get("EHPY_FUZZ", "ci")
 FUZZ = settings(settings.get_profile(PROFILE))
-STUDY_FUZZ = settings(FUZZ, max_examples=max(10, FUZZ.max_examples // 10))
+STUDY_FUZZ = settings(FUZZ, max_examples=max(10, FUZZ.max_examples // 5))
 
 CASE_LIMIT = 15.0  # s for one simulate / replace / batch case (each is a few ms of stepping)
 STUDY_LIMIT = 60.0
