@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 
 PKG = Path(ehpy.__file__).resolve().parent
 
-settings.register_profile("ci", max_examples=500, deadline=None, database=None, derandomize=True, print_blob=True,
+settings.register_profile("ci", max_examples=1200, deadline=None, database=None, derandomize=True, print_blob=True,
                           suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 settings.register_profile("long", max_examples=3300, deadline=None, database=None, print_blob=True,
                           suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
