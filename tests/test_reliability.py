@@ -79,11 +79,19 @@ HANG_CASES = ([("simulate", "paper", s) for s in HANG_SETS] + [("simulate", "hyd
               + [("stability", "paper", s) for s in ("controller.k1=1e300", "plant.w=5e-324")])
 
 
+HANG_CASES.append(("montecarlo", "study", "controller.k1=1e300"))
+
+
 @pytest.fixture(scope="module")
-def hang_results():
+def hang_results(tmp_path_factory):
     # all children at once: a hang costs the suite one time limit, not one per case
+    d = tmp_path_factory.mktemp("hang")
+    (d / "s.toml").write_text(STUDY_VARY.format(key="controller.k1", values="[350.0, 1e300]"))
+
     def one(case):
         cmd, sc, s = case
+        if cmd == "montecarlo":
+            return cli("montecarlo", "s.toml", "--out", "o", cwd=str(d), timeout=HANG_LIMIT)
         sets = [a for kv in s.split() + (["sim.t_end=0.6"] if sc == "paper" else []) for a in ("--set", kv)]
         return cli(cmd, sc, *sets, timeout=HANG_LIMIT)
     with ThreadPoolExecutor(len(HANG_CASES)) as ex:
