@@ -422,6 +422,8 @@ def test_fuzz_batch_overrides(worker, case):
         checked += 1
 
 
+# known: issue 17 item 4, controller.levant_order and sim.save_every cannot be varied (batch.rs probes
+# a key with 0.0): add them here with that fix
 STUDY_KEYS = ["plant.m", "plant.beta_e", "plant.ctl", "controller.k1", "controller.l0", "disturbance.amplitude",
               "noise.position_std", "sim.t_skip", "reference.frequency"]
 
@@ -468,6 +470,7 @@ def study_text(draw):
         lines.append('"sim.t_skip" = 0.01')
     lines.append("[vary]")
     lines += [f'"{k}" = {inline(v)}' for k, v in vary.items()]
+    # known: issue 17 item 5, a study whose runs all fail crashes in the scatter plot: plots on with that fix
     lines += ["[output]", "envelope = 0", "plots = false"]
     return "\n".join(lines) + "\n", vary
 
