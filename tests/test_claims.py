@@ -429,8 +429,6 @@ def test_the_scan_finds_a_bare_import():
         assert _unguarded_tomllib_imports(p) == [8]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: cli.py (_parse_value) imports tomllib bare; Python 3.9/3.10 "
-                                       "fail at `ehpy simulate --set`")
 def test_no_bare_tomllib_import_in_the_package():
     bad = {str(p.relative_to(PKG)): lines for p in sorted(PKG.rglob("*.py"))
            if (lines := _unguarded_tomllib_imports(p))}
