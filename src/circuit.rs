@@ -1,13 +1,13 @@
-//! Bindings for the pump / valve / cylinder circuit (ehcore::circuit): one run, configuration
+//! Bindings for the pump / valve / cylinder circuit (ehcore::model::circuit): one run, configuration
 //! in, numpy arrays out, the GIL released while Rust runs.
 
-use ehcore::circuit::{
+use ehcore::batch::circuit::run_circuit_batch;
+use ehcore::common::table::Table;
+use ehcore::config::{Method, Sim};
+use ehcore::model::circuit::{
     guidance, simulate, CircuitConfig, Cylinder, Rod, CYLINDER_SIGNALS, ROD_SIGNALS,
     SCALAR_SIGNALS, STATUS_CANCELLED, STATUS_INVALID,
 };
-use ehcore::circuit_batch::run_circuit_batch;
-use ehcore::config::{Method, Sim};
-use ehcore::table::Table;
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2};
 use pyo3::conversion::FromPyObjectOwned;
@@ -145,7 +145,7 @@ fn simulate_circuit<'py>(
     Ok(d)
 }
 
-/// Step-size guidance for a circuit (ehcore::circuit::guidance: the worst-case modes against
+/// Step-size guidance for a circuit (ehcore::model::circuit::guidance: the worst-case modes against
 /// the method at dt) of the configuration dict of `simulate_circuit`; the dict of
 /// `servo_guidance`.
 #[pyfunction]
@@ -159,7 +159,7 @@ fn circuit_guidance<'py>(
 }
 
 /// Runs n circuit runs: the configuration of `simulate_circuit` with the overrides `values`
-/// (n × len(keys)) of the numeric keys `keys` (ehcore::circuit_batch: `pump.c2`, `pump.q_scale`,
+/// (n × len(keys)) of the numeric keys `keys` (ehcore::batch::circuit: `pump.c2`, `pump.q_scale`,
 /// `valve.cd`, `cylinder[1].k`, `rod.m`, `sim.t_skip`, …) on `threads` threads, GIL released.
 /// Returns metrics (n × M), names (M metric names), invalid [(run, reason)] (status 3 rows),
 /// and when `keep` (else None) t, traj (n × len(CIRCUIT_SCALAR_SIGNALS) × T), traj_cylinder

@@ -7,7 +7,7 @@ use ehcore::batch::{batch_bytes, run_batch, run_batch_on, BatchError, Overrides}
 use ehcore::closed_loop::SIGNALS;
 use ehcore::config::{Method, ServoConfig};
 use ehcore::metrics::METRICS;
-use ehcore::stiffness::{Guidance, ModeKind, Verdict};
+use ehcore::solve::guidance::{Guidance, ModeKind, Verdict};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2};
 use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
@@ -281,7 +281,7 @@ pub(crate) fn guidance_dict<'py>(py: Python<'py>, g: &Guidance) -> PyResult<Boun
     Ok(d)
 }
 
-/// Step-size guidance for a servo configuration (ehcore::stiffness::servo_guidance).
+/// Step-size guidance for a servo configuration (ehcore::solve::guidance::servo_guidance).
 #[pyfunction]
 fn servo_guidance<'py>(
     py: Python<'py>,
@@ -290,7 +290,7 @@ fn servo_guidance<'py>(
     tables: &Bound<'py, PyDict>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let c = servo_config(numbers, texts, tables)?;
-    guidance_dict(py, &ehcore::stiffness::servo_guidance(&c))
+    guidance_dict(py, &ehcore::solve::guidance::servo_guidance(&c))
 }
 
 #[pymodule]

@@ -4,8 +4,8 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use ehcore::batch::{run_batch, Overrides};
-use ehcore::circuit::{simulate, CircuitConfig};
 use ehcore::config::{Method, ServoConfig};
+use ehcore::model::circuit::{simulate, CircuitConfig};
 use std::hint::black_box;
 use std::sync::atomic::{AtomicBool, AtomicUsize};
 

@@ -1,8 +1,8 @@
 //! Run configuration: numeric parameter groups (addressable by dotted key, gathered into lanes)
 //! and the structural choices that every run of a lane group shares.
 
+use crate::common::table::Table;
 use crate::lanes::V;
-use crate::table::Table;
 
 macro_rules! params {
     ($(#[$doc:meta])* $name:ident, $prefix:literal { $($f:ident = $def:expr),* $(,)? }) => {
@@ -527,7 +527,7 @@ impl ServoConfig {
             tables.push(("pump.flow", &self.structure.pump_flow));
         }
         for (k, tb) in tables {
-            if let Some(t) = crate::table::off_grid(tb.breakpoints(s.t_end), s.dt) {
+            if let Some(t) = crate::common::table::off_grid(tb.breakpoints(s.t_end), s.dt) {
                 return Err(format!(
                     "{k}: breakpoint t = {t} is not on the time grid i·dt (dt = {}); move it or change sim.dt",
                     s.dt

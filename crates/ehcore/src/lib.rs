@@ -1,21 +1,26 @@
 //! ehcore: electro-hydraulic servo and pump-circuit models, observers, controllers,
 //! fixed-step integrators and the batch runner. Pure Rust; the Python bindings live apart.
+//!
+//! Layout (each concept in one place):
+//!
+//! - [`model`]: the physical laws: valve orifice flows, cylinder, supply / pump, the circuit;
+//! - [`control`]: the law interface and the laws and estimators (backstepping, DOB, Levant, PID);
+//! - [`solve`]: stepping methods (explicit, SDIRK) and step-size guidance;
+//! - [`closed_loop`]: the servo loop: state layout, right-hand side, stepping, compiled variants;
+//! - [`batch`]: many runs from one base configuration (servo and circuit);
+//! - [`common`]: tables, seeded noise, reference and disturbance signals;
+//! - [`lanes`]: `V<L>`, L runs in lock-step;
+//! - [`config`], [`metrics`], [`status`]: the servo's keys, its metrics and every run outcome.
 
-pub mod backstepping;
 pub mod batch;
-pub mod circuit;
-pub mod circuit_batch;
 pub mod closed_loop;
+pub mod common;
 pub mod config;
-pub mod dob;
-pub mod implicit;
+pub mod control;
 pub mod lanes;
-pub mod levant;
 pub mod metrics;
-pub mod rng;
-pub mod servo;
-pub mod signals;
-pub mod stiffness;
-pub mod table;
+pub mod model;
+pub mod solve;
+pub mod status;
 
 pub use config::ServoConfig;

@@ -2,6 +2,7 @@
 
 use crate::closed_loop::{Aux, Outcome};
 use crate::lanes::V;
+use crate::status::{ModelKind, Status};
 
 pub const METRICS: [&str; 14] = [
     "rmse_e",
@@ -82,7 +83,7 @@ impl<const L: usize> Accum<L> {
     /// Writes lane `l`'s metrics in METRICS order; NaN where the run did not finish.
     pub fn write(&self, l: usize, dt: f64, o: Outcome, m: &mut [f64]) {
         let n = self.n.max(1.0);
-        let failed = o.status == 1 || o.status >= 3;
+        let failed = Status::from_code(ModelKind::Servo, o.status).is_none_or(Status::failed);
         let mean_abs = self.sae.0[l] / n;
         let var = (self.se2.0[l] / n - mean_abs * mean_abs).max(0.0);
         let vals = [

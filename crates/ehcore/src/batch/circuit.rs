@@ -20,7 +20,7 @@
 //! gives that run status 3 (its message in `invalid`), the others still run. Each run is
 //! computed on its own, so results are bit-identical for any thread count.
 
-use crate::circuit::{
+use crate::model::circuit::{
     metric_names, simulate, CircuitConfig, CYLINDER_SIGNALS, ROD_SIGNALS, SCALAR_SIGNALS,
     STATUS_CANCELLED, STATUS_INVALID,
 };
@@ -288,7 +288,7 @@ pub fn run_circuit_batch(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::circuit::Rod;
+    use crate::model::circuit::Rod;
 
     fn short() -> CircuitConfig {
         let mut c = CircuitConfig::default();

@@ -186,7 +186,7 @@ impl<const L: usize> Law<L> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::Rng;
+    use crate::common::rng::Rng;
 
     #[test]
     fn linear_form_equals_the_nested_law() {

@@ -1,0 +1,191 @@
+//! The structures compiled with their flags as constants, and the CPU-feature builds of the
+//! step loop.
+
+use super::{Group, Outcome};
+use crate::config::{ControllerKind, Disturbance, RefKind, ServoConfig, Structure, SupplyModel};
+use std::sync::atomic::AtomicBool;
+
+/// The structural choices the step loop branches on. `Flags::FAST` is the paper's structure
+/// (backstepping + DOB 1, Levant order 1, constant supply, no spool lag, no limit, no prefilter,
+/// no flow disturbance): the loop is compiled once more with these as constants (`FAST` = 1,
+/// and 2–4 for the variants below, see `Flags::fast`), so the hot path carries none of the
+/// other branches.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Flags {
+    pub(crate) kind: ControllerKind,
+    pub(crate) measured: bool,
+    pub(crate) order2: bool,
+    pub(crate) supply_measured: bool,
+    pub(crate) dob2: bool,
+    pub(crate) pump: bool,
+    pub(crate) filtered: bool,
+    pub(crate) lag: bool,
+    pub(crate) sat: bool,
+    pub(crate) fdist: bool,
+    /// a control period: the law is held between samples
+    pub(crate) sampled: bool,
+}
+
+impl Flags {
+    /// The structure of a lane group: what its runs share and which options any lane uses.
+    pub(crate) fn of(cfgs: &[&ServoConfig], s: &Structure) -> Flags {
+        let fdist_on = cfgs.iter().any(|c| {
+            c.flow_disturbance
+                != Disturbance {
+                    offset: 0.0,
+                    amplitude: 0.0,
+                    step: 0.0,
+                    ..c.flow_disturbance
+                }
+        });
+        Flags {
+            kind: s.controller,
+            measured: s.measured_velocity,
+            order2: s.levant_order == 2,
+            supply_measured: s.supply_measured,
+            dob2: cfgs.iter().any(|c| c.gains.l3 > 0.0)
+                && s.controller == ControllerKind::BacksteppingDob,
+            pump: s.supply == SupplyModel::Pump,
+            filtered: s.reference == RefKind::Filtered,
+            lag: cfgs.iter().any(|c| c.plant.valve_tau > 0.0),
+            sat: cfgs.iter().any(|c| c.plant.u_max.is_finite()),
+            fdist: fdist_on,
+            sampled: cfgs[0].sim.control_steps() > 0,
+        }
+    }
+    const FAST: Flags = Flags {
+        kind: ControllerKind::BacksteppingDob,
+        measured: false,
+        order2: false,
+        supply_measured: false,
+        dob2: false,
+        pump: false,
+        filtered: false,
+        lag: false,
+        sat: false,
+        fdist: false,
+        sampled: false,
+    };
+    /// The paper's structure with an input limit, spool lag, or both (common studies), each
+    /// compiled once more too.
+    const FAST_LIMIT: Flags = Flags {
+        sat: true,
+        ..Flags::FAST
+    };
+    const FAST_LAG: Flags = Flags {
+        lag: true,
+        ..Flags::FAST
+    };
+    const FAST_LAG_LIMIT: Flags = Flags {
+        lag: true,
+        sat: true,
+        ..Flags::FAST
+    };
+    /// The structures with a loop of their own; `FAST` = i + 1 selects `COMPILED[i]`.
+    const COMPILED: [Flags; 4] = [
+        Flags::FAST,
+        Flags::FAST_LIMIT,
+        Flags::FAST_LAG,
+        Flags::FAST_LAG_LIMIT,
+    ];
+    /// The structure's number for `Group::run_on` (0: branches at run time).
+    pub(crate) fn fast(self) -> u8 {
+        Flags::COMPILED
+            .iter()
+            .position(|&f| f == self)
+            .map_or(0, |i| i as u8 + 1)
+    }
+}
+
+pub(crate) fn cpu_has_avx() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `run_inner` compiled with a target feature enabled; callers check the CPU has it.
+macro_rules! simd_variant {
+    ($(#[$doc:meta])* $name:ident, $feature:literal) => {
+        $(#[$doc])*
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        unsafe fn $name<const FAST: u8>(
+            &self,
+            runs: [u64; L],
+            traj: &mut [f64],
+            metrics: &mut [f64],
+            cancel: &AtomicBool,
+        ) -> [Outcome; L] {
+            self.run_inner::<FAST>(runs, traj, metrics, cancel)
+        }
+    };
+}
+
+impl<const L: usize> Group<L> {
+    #[inline(always)]
+    pub(crate) fn fl<const FAST: u8>(&self) -> Flags {
+        if FAST == 0 {
+            self.flags
+        } else {
+            Flags::COMPILED[FAST as usize - 1]
+        }
+    }
+
+    /// Runs the L lanes to t_end. `traj` is [lane][signal][sample] (empty for metrics only),
+    /// `metrics` is [lane][metric].
+    pub fn run(
+        &self,
+        runs: [u64; L],
+        traj: &mut [f64],
+        metrics: &mut [f64],
+        cancel: &AtomicBool,
+    ) -> [Outcome; L] {
+        match self.flags.fast() {
+            1 => self.run_on::<1>(runs, traj, metrics, cancel),
+            2 => self.run_on::<2>(runs, traj, metrics, cancel),
+            3 => self.run_on::<3>(runs, traj, metrics, cancel),
+            4 => self.run_on::<4>(runs, traj, metrics, cancel),
+            _ => self.run_on::<0>(runs, traj, metrics, cancel),
+        }
+    }
+
+    pub(crate) fn run_on<const FAST: u8>(
+        &self,
+        runs: [u64; L],
+        traj: &mut [f64],
+        metrics: &mut [f64],
+        cancel: &AtomicBool,
+    ) -> [Outcome; L] {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = std::is_x86_feature_detected!("fma");
+            if L >= 8 && fma && std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
+                return unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) };
+            }
+            if fma && std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 and FMA, checked just above.
+                return unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) };
+            }
+        }
+        self.run_inner::<FAST>(runs, traj, metrics, cancel)
+    }
+
+    simd_variant!(
+        /// The same loop compiled for AVX2 and FMA. Only `mul_add` fuses (the compiler never
+        /// contracts), and it rounds once on every build: results stay bit-identical to the
+        /// baseline build.
+        run_avx2,
+        "avx2,fma"
+    );
+    simd_variant!(
+        /// Wide lanes on AVX-512 (FMA as in `run_avx2`).
+        run_avx512,
+        "avx512f,fma"
+    );
+}

@@ -1,0 +1,141 @@
+//! The servo valve's orifice flows, written once (see docs/model.md).
+//!
+//! A critically lapped four-way spool opening xv meters the load flow through the edge its
+//! sign picks, across the head Ps − sgn(xv)·x3:
+//!
+//! ```text
+//! QL = Cd·w·xv·ssqrt((Ps − sgn(xv)·x3)/ρ)        reversing past |x3| = Ps
+//! Qs = Cd·w·|xv|·sqrt(max(Ps − sgn(xv)·x3, 0)/ρ)  drawn from the supply
+//! ```
+//!
+//! Every function is generic over the lane count (`V<1>` is one run), takes the products the
+//! step loop derives once (Cd·w, 1/ρ), and is what the one-run path, the lanes, the law's own
+//! valve model and the observers all call, so their numbers agree bit for bit. The fused
+//! form the backstepping law allows ([`law_flow`], [`law_flow_pair`]) and the linearisation
+//! the step-size guidance uses ([`coefficients`]) live here too.
+
+use crate::config::Plant;
+use crate::lanes::{self, V};
+
+/// The head over ρ across the edge that a spool of sign `dir` opens: (Ps − sgn(dir)·x3)/ρ.
+#[inline(always)]
+pub fn head<const L: usize>(ps: V<L>, dir: V<L>, x3: V<L>, inv_rho: V<L>) -> V<L> {
+    (ps - dir.sgn1() * x3) * inv_rho
+}
+
+/// The orifice's root ssqrt((Ps − sgn(dir)·x3)/ρ): QL = Cd·w·xv·root.
+#[inline(always)]
+pub fn root<const L: usize>(ps: V<L>, dir: V<L>, x3: V<L>, inv_rho: V<L>) -> V<L> {
+    head(ps, dir, x3, inv_rho).ssqrt()
+}
+
+/// One run's roots for both spool directions at once, (+, −) in lanes (0, 1), before the
+/// sign is known; lane for lane the operations of [`root`].
+#[inline(always)]
+pub fn root_both_ways(ps: f64, x3: f64, inv_rho: f64) -> V<2> {
+    (V([ps - x3, ps + x3]) * inv_rho).ssqrt()
+}
+
+/// Load flow QL = Cd·w·xv·ssqrt((Ps − sgn(xv)·x3)/ρ), `cdw` = Cd·w.
+#[inline(always)]
+pub fn load_flow<const L: usize>(cdw: V<L>, xv: V<L>, x3: V<L>, ps: V<L>, inv_rho: V<L>) -> V<L> {
+    cdw * xv * root(ps, xv, x3, inv_rho)
+}
+
+/// Flow drawn from the supply Qs = Cd·w·|xv|·sqrt(max(Ps − sgn(xv)·x3, 0)/ρ), `cdw` = Cd·w.
+#[inline(always)]
+pub fn supply_flow<const L: usize>(cdw: V<L>, xv: V<L>, x3: V<L>, ps: V<L>, inv_rho: V<L>) -> V<L> {
+    cdw * xv.abs() * ((ps - xv.sgn1() * x3).max(V::splat(0.0)) * inv_rho).sqrt()
+}
+
+/// The valve's flow term under the law's u = φ/g/√head_law, c·φ/g·ssqrt(head_valve/ρ)/√head_law,
+/// as (c·φ/g/head_law·sgn h)·√|h| with h = head_valve/ρ·head_law (one root, one division, both
+/// started as soon as x3 is known), returned as its two factors. `kp` = c·φ/g; `dir` is φ/g,
+/// whose sign picks the head as the law's does.
+#[inline(always)]
+pub fn law_flow<const L: usize>(
+    kp: V<L>,
+    dir: V<L>,
+    ps: V<L>,
+    x3: V<L>,
+    inv_rho: V<L>,
+    head_law: V<L>,
+) -> (V<L>, V<L>) {
+    let hv = head(ps, dir, x3, inv_rho);
+    (
+        (kp * (1.0 / head_law)).mul_sgn(hv),
+        (hv.abs() * head_law).sqrt(),
+    )
+}
+
+/// [`law_flow`] for one run with both signs computed at once before φ is known (`heads_law`
+/// the law's heads for (+, −), `phi_g` picks the pair's lane); lane for lane the operations of
+/// `law_flow`, so one run equals its batch row bit for bit.
+///
+/// # Safety
+/// The CPU must have AVX (the pick is a permute).
+#[inline(always)]
+pub unsafe fn law_flow_pair(
+    kp: f64,
+    phi_g: f64,
+    ps: f64,
+    x3: f64,
+    inv_rho: f64,
+    heads_law: V<2>,
+) -> (f64, f64) {
+    let hv = V([ps - x3, ps + x3]) * inv_rho;
+    let c = lanes::mul_sgn_pair(V::splat(kp) * lanes::recip_pair(heads_law), hv);
+    let r = lanes::sqrt_abs_mul_pair(hv, heads_law);
+    // SAFETY: the caller guarantees AVX
+    unsafe { (lanes::pick_pair(phi_g, c), lanes::pick_pair(phi_g, r)) }
+}
+
+/// Valve flow gain Kq = ∂QL/∂xv and flow-pressure coefficient Kc = −∂QL/∂x3 at (x3, xv), the
+/// head floored at 1e-6·Ps (the linearisation of [`load_flow`]).
+pub fn coefficients(p: &Plant, x3: f64, xv: f64) -> (f64, f64) {
+    let sig = if xv < 0.0 { -1.0 } else { 1.0 };
+    let head = (p.ps - sig * x3).max(HEAD_FLOOR * p.ps);
+    let kq = p.cd * p.w * (head / p.rho).sqrt();
+    let kc = p.cd * p.w * xv.abs() / (2.0 * (p.rho * head).sqrt());
+    (kq, kc)
+}
+
+/// The head floor of [`coefficients`], as a fraction of Ps (keeps Kc finite at a closed edge).
+const HEAD_FLOOR: f64 = 1e-6;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fused flow equals the textbook c·φ/g·ssqrt(head_valve/ρ)/√head_law to rounding, for
+    /// both signs of φ, for a floored law head, and past the valve's reversal (|x3| > Ps).
+    #[test]
+    fn law_flow_is_the_textbook_flow() {
+        let (ps, rho, c) = (7e6, 850.0, 3.7e3);
+        let floor = 0.01 * ps;
+        let mut worst = 0.0f64;
+        for i in 0..=400 {
+            let x3 = -1.2 * ps + 2.4 * ps * i as f64 / 400.0;
+            for phi_g in [2.5e-3, -2.5e-3, 1e-9, -7.0] {
+                let s = if phi_g < 0.0 { -1.0 } else { 1.0 };
+                let head_law = (ps - s * x3).max(floor);
+                let hv = (ps - s * x3) / rho;
+                let textbook = c * phi_g * hv.signum() * hv.abs().sqrt() / head_law.sqrt();
+                let (coef, root) = law_flow(
+                    V([c * phi_g]),
+                    V([phi_g]),
+                    V([ps]),
+                    V([x3]),
+                    V([1.0 / rho]),
+                    V([head_law]),
+                );
+                let fused = coef.0[0] * root.0[0];
+                let scale = (c * phi_g).abs() * (2.2 * ps / rho).sqrt() / floor.sqrt();
+                worst = worst.max((fused - textbook).abs() / scale);
+                assert_eq!(fused == 0.0, textbook == 0.0, "x3 {x3}, φ/g {phi_g}");
+                assert!(fused.signum() == textbook.signum() || textbook == 0.0);
+            }
+        }
+        assert!(worst < 4e-16, "largest error {worst:e} of the flow's scale");
+    }
+}

@@ -1,0 +1,119 @@
+//! The sampled-data loop: the law held over a control period T while the plant runs, the
+//! observers by Euler at T; its one-period map and the largest period that keeps it stable.
+
+use super::eigen::{balance, balanced_eigenvalues};
+use super::servo::{servo_loop_matrix, Loop, ServoOptions};
+use crate::config::{Gains, Model, Plant};
+use nalgebra::DMatrix;
+
+/// The sampled-data loop over one control period T (SPEC §7): u_k is the law, linearised, at
+/// the samples, held while the plant runs (the exact transition of the held plant over T), and
+/// the observer states take one Euler step of T. Returns the one-period map, in balanced
+/// coordinates (its eigenvalues are the loop's), or None when nothing sampled feeds back.
+pub fn sampled_loop_map(
+    plant: &Plant,
+    model: &Model,
+    g: &Gains,
+    o: &ServoOptions,
+    t: f64,
+) -> Option<DMatrix<f64>> {
+    if t <= 0.0 {
+        return None;
+    }
+    let cont = ServoOptions {
+        control_period: 0.0,
+        ..o.clone()
+    };
+    let (kind, ac) = servo_loop_matrix(plant, model, g, &cont);
+    if kind == Loop::Plant {
+        return None;
+    }
+    let held = ServoOptions {
+        control_period: t,
+        ..o.clone()
+    };
+    let (_, ap) = servo_loop_matrix(plant, model, g, &held);
+    let (kq, _) = crate::model::valve::coefficients(plant, o.x3, o.xv);
+    let b = 4.0 * plant.beta_e / plant.vt * kq * plant.kv;
+    if b == 0.0 || !b.is_finite() {
+        return None;
+    }
+    let n = ac.nrows();
+    // the law's share of ẋ3 in the continuous loop is b·u: u = K·(states)
+    let k: Vec<f64> = (0..n)
+        .map(|j| (ac[(2, j)] - if j < 3 { ap[(2, j)] } else { 0.0 }) / b)
+        .collect();
+    // x1 is in metres and x3 in pascals: work in the balanced coordinates of the loop
+    let (acb, d) = balance(&ac);
+    let mut aug = DMatrix::zeros(4, 4);
+    for i in 0..3 {
+        for j in 0..3 {
+            aug[(i, j)] = ap[(i, j)] * d[j] / d[i];
+        }
+    }
+    aug[(2, 3)] = b / d[2];
+    // [[Φ, Γ], [0, 1]] = exp([[A, b], [0, 0]]·T)
+    let e = (aug * t).exp();
+    let mut m = DMatrix::zeros(n, n);
+    for i in 0..n {
+        for j in 0..n {
+            m[(i, j)] = if i < 3 {
+                let phi = if j < 3 { e[(i, j)] } else { 0.0 };
+                phi + e[(i, 3)] * k[j] * d[j]
+            } else {
+                f64::from(u8::from(i == j)) + t * acb[(i, j)]
+            };
+        }
+    }
+    Some(m)
+}
+
+/// Spectral radius of [`sampled_loop_map`] at period `t` (> 1: the sampled loop diverges).
+pub fn sampled_loop_radius(
+    plant: &Plant,
+    model: &Model,
+    g: &Gains,
+    o: &ServoOptions,
+    t: f64,
+) -> Option<f64> {
+    let m = sampled_loop_map(plant, model, g, o, t)?;
+    Some(
+        balanced_eigenvalues(&m)
+            .iter()
+            .map(|l| l.norm())
+            .fold(0.0, f64::max),
+    )
+}
+
+/// Scan of [`largest_stable_period`]: from t·SCAN_FROM up to t, STEP apart.
+pub(crate) const SCAN_FROM: f64 = 1e-3;
+pub(crate) const STEP: f64 = 1.02;
+
+/// The largest period up to `t` below which the sampled loop is stable all the way down (a log
+/// scan), or None when even the shortest period scanned is unstable.
+pub(crate) fn largest_stable_period(
+    plant: &Plant,
+    model: &Model,
+    g: &Gains,
+    o: &ServoOptions,
+    t: f64,
+) -> Option<f64> {
+    scan_up(t, |tt| {
+        sampled_loop_radius(plant, model, g, o, tt).is_some_and(|r| r < 1.0)
+    })
+}
+
+/// The largest period up to `t` below which `stable` holds all the way down (a log scan from
+/// t·SCAN_FROM), or None when it fails at the shortest period.
+fn scan_up(t: f64, stable: impl Fn(f64) -> bool) -> Option<f64> {
+    let mut best = None;
+    let mut tt = t * SCAN_FROM;
+    while tt < t && stable(tt) {
+        best = Some(tt);
+        tt *= STEP;
+    }
+    if tt >= t && stable(t) {
+        best = Some(t);
+    }
+    best
+}
