@@ -5,7 +5,7 @@ use ehcore::batch::circuit::run_circuit_batch;
 use ehcore::common::table::Table;
 use ehcore::config::{Method, Sim};
 use ehcore::model::circuit::{
-    guidance, simulate, CircuitConfig, Cylinder, Rod, CYLINDER_SIGNALS, ROD_SIGNALS,
+    guidance, metric_names, simulate, CircuitConfig, Cylinder, Rod, CYLINDER_SIGNALS, ROD_SIGNALS,
     SCALAR_SIGNALS, STATUS_CANCELLED, STATUS_INVALID,
 };
 use numpy::ndarray::{Array2, Array3, Array4};
@@ -102,7 +102,7 @@ fn circuit_config(config: &Bound<'_, PyDict>) -> PyResult<CircuitConfig> {
     })
 }
 
-/// Runs one circuit (SPEC §5) of the configuration dict of [`circuit_config`]. Returns t, q_pump, p1 (T,), p2, p3, x, v, q, area (T × cylinders), with a rod z, z_dot,
+/// Runs one circuit (docs/model.md) of the configuration dict of [`circuit_config`]. Returns t, q_pump, p1 (T,), p2, p3, x, v, q, area (T × cylinders), with a rod z, z_dot,
 /// theta, theta_dot (T,), and metrics (dict), status, t_stop. Raises ValueError when the
 /// configuration is invalid and KeyboardInterrupt on Ctrl-C.
 #[pyfunction]
@@ -114,8 +114,8 @@ fn simulate_circuit<'py>(
     cfg.validate().map_err(PyValueError::new_err)?;
     // a circuit step costs about ten servo steps per cylinder (the loop's Newton solve)
     let weight = 10.0 * cfg.cylinders.len() as f64;
-    let inline = cfg.sim.n_steps() as f64 * weight <= crate::INLINE_STEPS;
-    let out = crate::run_detached(py, None, inline, |cancel, _| simulate(&cfg, cancel))?;
+    let inline = cfg.sim.n_steps() as f64 * weight <= crate::threads::INLINE_STEPS;
+    let out = crate::threads::run_detached(py, None, inline, |cancel, _| simulate(&cfg, cancel))?;
     if out.status == STATUS_CANCELLED {
         return Err(PyKeyboardInterrupt::new_err("circuit run cancelled"));
     }
@@ -155,7 +155,7 @@ fn circuit_guidance<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let cfg = circuit_config(config)?;
     cfg.validate().map_err(PyValueError::new_err)?;
-    crate::guidance_dict(py, &guidance(&cfg))
+    crate::convert::guidance_dict(py, &guidance(&cfg))
 }
 
 /// Runs n circuit runs: the configuration of `simulate_circuit` with the overrides `values`
@@ -178,10 +178,10 @@ fn simulate_circuit_batch<'py>(
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let base = circuit_config(config)?;
-    let (n, vals) = crate::batch_values(&values, keys.len())?;
-    let pool = crate::pool(threads)?;
+    let (n, vals) = crate::convert::batch_values(&values, keys.len())?;
+    let pool = crate::threads::pool(threads)?;
     let progress: Option<Py<PyAny>> = progress.map(|p| p.unbind());
-    let result = crate::run_detached(
+    let result = crate::threads::run_detached(
         py,
         progress.as_ref().map(|p| p.clone_ref(py)),
         false,
@@ -227,6 +227,14 @@ fn simulate_circuit_batch<'py>(
     Ok(d)
 }
 
+/// The circuit's metric names in column order for `n_cylinders` cylinders, with or without a
+/// rod (status is column 0, t_stop column 1).
+#[pyfunction]
+#[pyo3(signature = (n_cylinders, rod=false))]
+fn circuit_metric_names(n_cylinders: usize, rod: bool) -> Vec<String> {
+    metric_names(n_cylinders, rod)
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("CIRCUIT_SCALAR_SIGNALS", SCALAR_SIGNALS.to_vec())?;
     m.add("CIRCUIT_CYLINDER_SIGNALS", CYLINDER_SIGNALS.to_vec())?;
@@ -234,5 +242,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simulate_circuit, m)?)?;
     m.add_function(wrap_pyfunction!(circuit_guidance, m)?)?;
     m.add_function(wrap_pyfunction!(simulate_circuit_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(circuit_metric_names, m)?)?;
     Ok(())
 }

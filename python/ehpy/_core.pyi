@@ -12,12 +12,16 @@ __all__ = [
     "SERVO_METRICS",
     "SERVO_NUMERIC_KEYS",
     "SERVO_SIGNALS",
+    "STATUS",
     "__version__",
     "circuit_guidance",
+    "circuit_metric_names",
     "servo_guidance",
+    "servo_schema",
     "simulate_circuit",
     "simulate_circuit_batch",
     "simulate_servo_batch",
+    "status_text",
     "validate_servo",
 ]
 
@@ -26,6 +30,12 @@ SERVO_SIGNALS: list[str]
 SERVO_METRICS: list[str]
 SERVO_NUMERIC_KEYS: list[str]
 LANES: int
+# (model, code, name, text) for every status of "servo" and "circuit"
+STATUS: list[tuple[str, int, str, str]]
+
+def status_text(model: str, code: int) -> str: ...
+# (key, default, lower, lower_inclusive, upper, kind "float" | "int")
+def servo_schema() -> list[tuple[str, float, float, bool, float, str]]: ...
 
 def validate_servo(
     numbers: dict[str, float], texts: dict[str, str], tables: dict[str, tuple[list[float], list[float]]]
@@ -69,3 +79,4 @@ def simulate_circuit_batch(
     threads: int | None = None,
     progress: Callable[[int], Any] | None = None,
 ) -> dict[str, Any]: ...
+def circuit_metric_names(n_cylinders: int, rod: bool = False) -> list[str]: ...

@@ -34,7 +34,7 @@ macro_rules! params {
 }
 
 params!(
-    /// Servo plant of SPEC §1 (the truth being simulated).
+    /// Servo plant (docs/model.md) (the truth being simulated).
     Plant, "plant" {
         m = 10.0, k = 50.0, b = 1000.0, ap = 4.812e-4, beta_e = 1.8e9, vt = 6.2e-5,
         ctl = 2.48815e-14, w = 5.2e-3, rho = 840.0, cd = 0.6, kv = 1.33e-5, ps = 12e6,
@@ -59,7 +59,7 @@ params!(
 );
 
 params!(
-    /// Reference signal parameters (SPEC §7.3); which are used depends on the kind.
+    /// Reference signal parameters (docs/model.md); which are used depends on the kind.
     Reference, "reference" {
         amplitude = 0.02, frequency = 0.5, offset = 0.0, phase = 0.0,
         from = 0.0, to = 0.01, t0 = 0.0, duration = 0.5, value = 0.0, omega = 50.0,
@@ -80,7 +80,7 @@ params!(
 );
 
 params!(
-    /// Supply pump of the pump-fed servo (SPEC §6); flow from the table, scaled by q_scale.
+    /// Supply pump of the pump-fed servo (docs/model.md); flow from the table, scaled by q_scale.
     Pump, "pump" { c2 = 8.333333333333333e-11, vs = 1e-3, beta = 1.8e9, q_scale = 1.0 }
 );
 
@@ -222,6 +222,30 @@ pub struct ServoConfig {
 }
 
 /// Keys of `Sim` and the seed: numeric, but changing them changes the grid, not a lane.
+/// Numeric keys that take whole numbers.
+pub const INTEGER_KEYS: &[&str] = &["controller.levant_order", "noise.seed", "sim.save_every"];
+
+/// A numeric key's lower bound.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Bound {
+    None,
+    /// v >= the bound
+    AtLeast(f64),
+    /// v > the bound
+    Above(f64),
+}
+
+/// One numeric key of the servo: its default and the range the checks accept.
+#[derive(Clone, Debug, PartialEq)]
+pub struct KeySchema {
+    pub key: String,
+    pub default: f64,
+    pub lower: Bound,
+    /// inclusive (∞: none)
+    pub upper: f64,
+    pub integer: bool,
+}
+
 pub const SIM_KEYS: &[&str] = &[
     "sim.t_end",
     "sim.dt",
@@ -391,6 +415,89 @@ impl ServoConfig {
         keys
     }
 
+    /// Reads a numeric parameter by its dotted key (the keys of [`ServoConfig::numeric_keys`]).
+    pub fn get(&self, key: &str) -> Option<f64> {
+        if let Some(f) = key.strip_prefix("controller.model.") {
+            return self.model.get(f);
+        }
+        let (group, f) = key.split_once('.')?;
+        match (group, f) {
+            ("plant", _) => self.plant.get(f),
+            ("controller", "levant_order") => Some(self.structure.levant_order as f64),
+            ("controller", _) => self.gains.get(f),
+            ("reference", _) => self.reference.get(f),
+            ("disturbance", _) => self.disturbance.get(f),
+            ("flow_disturbance", _) => self.flow_disturbance.get(f),
+            ("noise", "seed") => Some(self.seed as f64),
+            ("noise", _) => self.noise.get(f),
+            ("pump", _) => self.pump.get(f),
+            ("sim", "t_end") => Some(self.sim.t_end),
+            ("sim", "dt") => Some(self.sim.dt),
+            ("sim", "save_every") => Some(self.sim.save_every as f64),
+            ("sim", "control_period") => Some(self.sim.control_period),
+            ("sim", "t_skip") => Some(self.sim.t_skip),
+            _ => None,
+        }
+    }
+
+    /// Every numeric key with its default (the paper's value), the lower bound [`set`] and
+    /// [`validate`] enforce and whether it is an integer. The bounds are found by asking those
+    /// two checks (under the paper's structure and the structures that check more keys), so the
+    /// schema cannot disagree with them; bounds between keys (t_skip < t_end, …) are not listed.
+    ///
+    /// [`set`]: ServoConfig::set
+    /// [`validate`]: ServoConfig::validate
+    pub fn schema() -> Vec<KeySchema> {
+        let paper = ServoConfig::paper();
+        let mut bases = vec![paper.clone()];
+        for (k, v) in [
+            ("model", "pump-fed"),
+            ("reference.kind", "smooth-step"),
+            ("reference.kind", "filtered"),
+        ] {
+            let mut c = paper.clone();
+            if c.set_str(k, v).is_ok() && c.validate().is_ok() {
+                bases.push(c);
+            }
+        }
+        let accepts = |key: &str, v: f64| {
+            bases.iter().all(|b| {
+                let mut c = b.clone();
+                c.set(key, v).is_ok() && c.validate().is_ok()
+            })
+        };
+        Self::numeric_keys()
+            .into_iter()
+            .map(|key| {
+                let default = paper.get(&key).unwrap_or(f64::NAN);
+                let integer = INTEGER_KEYS.contains(&key.as_str());
+                let (lower, upper) = if integer {
+                    let lo = (0..3).map(f64::from).find(|&v| accepts(&key, v));
+                    let lo = lo.unwrap_or(f64::NAN);
+                    let up = if accepts(&key, lo + 2.0) {
+                        f64::INFINITY
+                    } else {
+                        lo + 1.0
+                    };
+                    (Bound::AtLeast(lo), up)
+                } else if accepts(&key, -1.0) {
+                    (Bound::None, f64::INFINITY)
+                } else if accepts(&key, 0.0) {
+                    (Bound::AtLeast(0.0), f64::INFINITY)
+                } else {
+                    (Bound::Above(0.0), f64::INFINITY)
+                };
+                KeySchema {
+                    key,
+                    default,
+                    lower,
+                    upper,
+                    integer,
+                }
+            })
+            .collect()
+    }
+
     /// Checks what would make a run meaningless; the message names the key and the value.
     pub fn validate(&self) -> Result<(), String> {
         let pos = |key: &str, v: f64| -> Result<(), String> {
@@ -535,5 +642,28 @@ impl ServoConfig {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod schema_tests {
+    use super::*;
+
+    #[test]
+    fn schema_lists_every_key_with_the_checks_bounds() {
+        let sc = ServoConfig::schema();
+        assert_eq!(sc.len(), ServoConfig::numeric_keys().len());
+        let by = |k: &str| sc.iter().find(|s| s.key == k).unwrap().clone();
+        assert_eq!(by("plant.m").lower, Bound::Above(0.0));
+        assert_eq!(by("plant.k").lower, Bound::AtLeast(0.0));
+        assert_eq!(by("reference.offset").lower, Bound::None);
+        assert_eq!(by("pump.c2").lower, Bound::Above(0.0));
+        let lo = by("controller.levant_order");
+        assert!(lo.integer && lo.lower == Bound::AtLeast(1.0) && lo.upper == 2.0);
+        assert_eq!(by("sim.save_every").lower, Bound::AtLeast(1.0));
+        let paper = ServoConfig::paper();
+        for s in &sc {
+            assert_eq!(Some(s.default), paper.get(&s.key), "{}", s.key);
+        }
     }
 }

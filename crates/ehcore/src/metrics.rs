@@ -1,4 +1,4 @@
-//! Per-run metrics of SPEC §8.3, accumulated while the run steps (memory O(1) per run).
+//! Per-run metrics (docs/metrics.md), accumulated while the run steps (memory O(1) per run).
 
 use crate::closed_loop::{Aux, Outcome};
 use crate::lanes::V;

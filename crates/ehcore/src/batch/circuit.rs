@@ -1,4 +1,4 @@
-//! Batches of circuit runs (SPEC §8.5 for `model = "circuit"`): one base [`CircuitConfig`] and
+//! Batches of circuit runs (`model = "circuit"`): one base [`CircuitConfig`] and
 //! per-run overrides of numeric keys, run with rayon (one run per task) on the current pool.
 //!
 //! # Keys

@@ -13,6 +13,18 @@ use crate::metrics::{Accum, METRICS};
 use crate::solve::explicit;
 use crate::solve::sdirk::{OdeSystem, Options, Sdirk};
 use crate::status::Status;
+
+/// Typical magnitudes the implicit stepper scales its Newton tolerance by (each state's scale
+/// is the larger of its typical value and |x(0)|; pressures use Ps, the spool kv).
+mod newton_scale {
+    /// positions [m], velocities [m/s] and the differentiator and PID states
+    pub const MOTION: f64 = 1e-2;
+    /// floor of the force observer's state p = l0·m·v + d̂ [N]
+    pub const FORCE_DOB: f64 = 1e3;
+    /// floor of the pressure observer's state r = D̂3 − l3·x3 [Pa/s]
+    pub const PRESSURE_DOB: f64 = 1e6;
+}
+use crate::common::CANCEL_POLL_MASK;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The closed loop as an ODE in the states the implicit stepper integrates; the others (the
@@ -79,7 +91,7 @@ impl<const L: usize> Group<L> {
         n
     }
 
-    /// V1, V2, V3 of SPEC §4 from the true states and the true d.
+    /// V1, V2, V3 (docs/model.md) from the true states and the true d.
     #[inline(always)]
     pub fn lyapunov(&self, x: &X<L>, a: &Aux<L>) -> [V<L>; 3] {
         let (z1, z2, z3) = self
@@ -157,12 +169,15 @@ impl<const L: usize> Group<L> {
                 for l in 0..L {
                     let p = &self.plant;
                     let typical = match j {
-                        ix::X1 | ix::X2 => 1e-2,
+                        ix::X1 | ix::X2 => newton_scale::MOTION,
                         ix::X3 | ix::PS => p.ps.0[l],
                         ix::XV => p.kv.0[l],
-                        ix::P => self.gains.l0.0[l] * self.model.m.0[l] * 1e-2 + 1e3,
-                        ix::R => self.gains.l3.0[l] * p.ps.0[l] + 1e6,
-                        _ => 1e-2,
+                        ix::P => {
+                            self.gains.l0.0[l] * self.model.m.0[l] * newton_scale::MOTION
+                                + newton_scale::FORCE_DOB
+                        }
+                        ix::R => self.gains.l3.0[l] * p.ps.0[l] + newton_scale::PRESSURE_DOB,
+                        _ => newton_scale::MOTION,
                     };
                     scale[k * L + l] = typical.max(x[j].0[l].abs());
                 }
@@ -182,7 +197,7 @@ impl<const L: usize> Group<L> {
                     exo.q.advance(i, dt);
                 }
             }
-            if i & 4095 == 0 && cancel.load(Ordering::Relaxed) {
+            if i & CANCEL_POLL_MASK == 0 && cancel.load(Ordering::Relaxed) {
                 for o in out.iter_mut() {
                     *o = Outcome {
                         status: Status::Cancelled.code(),

@@ -1,4 +1,4 @@
-//! Reference signals (yd and three derivatives) and disturbances of SPEC §7.3.
+//! Reference signals (yd and three derivatives) and disturbances (docs/model.md)
 
 use crate::config::{Disturbance, RefKind, Reference};
 use core::f64::consts::PI;

@@ -1,4 +1,4 @@
-//! The backstepping law of SPEC §3.1 (corrected from the paper, §3.3).
+//! The backstepping law (docs/model.md) (corrected from the paper, §3.3).
 
 use crate::config::{Gains, Model};
 use crate::lanes::V;
@@ -36,7 +36,7 @@ pub struct Law<const L: usize> {
     eps: V<L>,
     /// φ is linear in (x1, v, x3, d̂) and the reference: φ = a·(x1, v, x3, d̂) + r·(yd..yd‴) − D̂3.
     /// Summed as a short tree instead of the nested form, the law's critical path is a quarter
-    /// as long; `phi_nested` keeps the SPEC's form for the tests.
+    /// as long; `phi_nested` keeps the documented form for the tests.
     a: [V<L>; 4],
     r: [V<L>; 4],
 }
@@ -142,7 +142,7 @@ impl<const L: usize> Law<L> {
         ((a[0] * x1 + a[1] * v) + (a[2] * x3 - d3_hat)) + (self.phi_ref(r) + a[3] * d_hat)
     }
 
-    /// φ in the nested form of SPEC §3.1 (z1, z2, α2, z3, α̇2), for checking the linear form.
+    /// φ in the nested form (docs/model.md) (z1, z2, α2, z3, α̇2), for checking the linear form.
     #[inline(always)]
     pub fn phi_nested(
         &self,

@@ -1,4 +1,4 @@
-//! Disturbance observers of SPEC §2, built on auxiliary states so no derivative is measured.
+//! Disturbance observers (docs/model.md), built on auxiliary states so no derivative is measured.
 
 use crate::lanes::V;
 

@@ -1,4 +1,4 @@
-//! L-stable fixed-step implicit integration (SPEC §7, `method = "implicit"`).
+//! L-stable fixed-step implicit integration (docs/numerics.md, `method = "implicit"`).
 //!
 //! # Method
 //!

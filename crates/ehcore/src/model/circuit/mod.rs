@@ -1,4 +1,4 @@
-//! The pump / valve / cylinder / spring circuit of SPEC §5 (the Simulink `hydcyl` examples):
+//! The pump / valve / cylinder / spring circuit (docs/model.md) (the Simulink `hydcyl` examples):
 //! one pump with laminar leakage feeding any number of valve / line / cylinder assemblies, and
 //! the `hydrod` variant in which two cylinders lift a rod with mass and inertia.
 //!
@@ -28,11 +28,11 @@
 //!
 //! # The algebraic loop
 //!
-//! One cylinder: closed form q = φ(kq, 1/C1 + 1/C2, Q/C2 − p3), p1 = (Q − q)/C2 (SPEC §5).
+//! One cylinder: closed form q = φ(kq, 1/C1 + 1/C2, Q/C2 − p3), p1 = (Q − q)/C2 (docs/model.md).
 //! Several: p1 is the unique root of the strictly increasing g(p1) = C2·p1 + Σ qi(p1) − Q,
 //! found by a safeguarded Newton iteration (bisection whenever a Newton step leaves the current
 //! bracket) to machine precision at every evaluation ([`solve_p1`]). The bracket is
-//! [min(0, Q/C2, min p3), max(0, Q/C2, max p3)]: SPEC's [min(0, min p3), max(Q/C2, max p3)]
+//! [min(0, Q/C2, min p3), max(0, Q/C2, max p3)]: the documented [min(0, min p3), max(Q/C2, max p3)]
 //! for Q ≥ 0, and valid for any sign of Q.
 //!
 //! # p3 ≥ 0
@@ -57,6 +57,7 @@
 //! small iteration matrix to nalgebra's LU).
 
 use crate::common::table::{off_grid, Table};
+use crate::common::CANCEL_POLL_MASK;
 use crate::config::{Method, Sim};
 use crate::solve::sdirk::{OdeSystem, Options, Sdirk};
 use crate::status::Status;
@@ -97,7 +98,7 @@ pub struct Cylinder {
 }
 
 impl Default for Cylinder {
-    /// The Simulink example data (SPEC §5), orifice area 0.001·t.
+    /// The Simulink example data (docs/model.md), orifice area 0.001·t.
     fn default() -> Self {
         Self {
             k: 5e4,
@@ -116,7 +117,7 @@ impl Default for Cylinder {
     }
 }
 
-/// A rigid rod on two cylinders (SPEC §5, `hydrod`).
+/// A rigid rod on two cylinders (docs/model.md, `hydrod`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rod {
     /// Mass [kg].
@@ -154,7 +155,7 @@ pub struct CircuitConfig {
 }
 
 impl Default for CircuitConfig {
-    /// `hydcyl` (SPEC §5).
+    /// `hydcyl` (docs/model.md).
     fn default() -> Self {
         Self {
             c2: 3e-9,
@@ -177,7 +178,7 @@ impl Default for CircuitConfig {
 }
 
 impl CircuitConfig {
-    /// The `hydcyl4` example (SPEC §5): four cylinders (K, Ac, β), (K/4, Ac/4, β), (4K, 4Ac, β),
+    /// The `hydcyl4` example (docs/model.md): four cylinders (K, Ac, β), (K/4, Ac/4, β), (4K, 4Ac, β),
     /// (K, Ac, β/1000) on one pump whose flow halves at 0.05 s, valves opening as 0.02·t.
     pub fn hydcyl4() -> Self {
         let base = Cylinder {
@@ -900,7 +901,7 @@ pub fn simulate(cfg: &CircuitConfig, cancel: &AtomicBool) -> CircuitOut {
     let h = dt;
     for i in 0..=nsteps {
         let ti = i as f64 * dt;
-        if i & 4095 == 0 && cancel.load(Ordering::Relaxed) {
+        if i & CANCEL_POLL_MASK == 0 && cancel.load(Ordering::Relaxed) {
             status = STATUS_CANCELLED;
             t_stop = ti;
             break;

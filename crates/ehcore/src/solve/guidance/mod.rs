@@ -1,11 +1,11 @@
-//! Step-size guidance (SPEC §7): the fastest modes of the servo loop and the pump circuit, and
+//! Step-size guidance (docs/numerics.md): the fastest modes of the servo loop and the pump circuit, and
 //! what they mean for a fixed-step method at a given dt.
 //!
 //! Servo: the eigenvalues of the analytic linearisation, at an operating point, of the loop
 //! the integrator advances ([`servo_loop_matrix`]: plant, law and DOBs when the law runs in
 //! the right-hand side; the plant with u held when it is sampled), each named after the
 //! closed-form estimate it matches — the oil column at ω_h = sqrt(4βe·Ap²/(Vt·m)), the
-//! pressure pole −(4βe/Vt)(Ctl + Kc), the error dynamics of SPEC §3.1, −l0, −l3, −1/tf — or
+//! pressure pole −(4βe/Vt)(Ctl + Kc), the error dynamics (docs/model.md), −l0, −l3, −1/tf — or
 //! after the loop when none does. (With the differentiator's v̂ as velocity, the law and the
 //! force DOB couple with the oil column: the paper's loop has −3109, −266 ± 1102i and −29
 //! where the closed forms say ω_h = 1640, l0 = 1490, k2 = 1700; with measured velocity the

@@ -6,7 +6,7 @@ use super::servo::{servo_loop_matrix, Loop, ServoOptions};
 use crate::config::{Gains, Model, Plant};
 use nalgebra::DMatrix;
 
-/// The sampled-data loop over one control period T (SPEC §7): u_k is the law, linearised, at
+/// The sampled-data loop over one control period T (docs/numerics.md): u_k is the law, linearised, at
 /// the samples, held while the plant runs (the exact transition of the held plant over T), and
 /// the observer states take one Euler step of T. Returns the one-period map, in balanced
 /// coordinates (its eigenvalues are the loop's), or None when nothing sampled feeds back.

@@ -68,7 +68,7 @@ pub fn hydraulic_frequency(p: &Plant) -> f64 {
     (4.0 * p.beta_e * p.ap * p.ap / (p.vt * p.m)).sqrt()
 }
 
-/// Eigenvalues of the error system of SPEC §3.1 (exact states):
+/// Eigenvalues of the error system (docs/model.md) (exact states):
 /// [[−k1, 1, 0], [−1, −k2, Ap/m], [0, −Ap/m, −k3]].
 pub fn error_dynamics(model: &Model, g: &Gains) -> [Complex<f64>; 3] {
     let a = model.ap / model.m;
@@ -103,7 +103,7 @@ pub enum Loop {
     Pid,
 }
 
-/// The loop the integrator advances, linearised at the operating point: the plant of SPEC §1
+/// The loop the integrator advances, linearised at the operating point: the plant (docs/model.md)
 /// with, when the law runs inside the right-hand side, the law of §3 (on the model
 /// parameters) and the DOBs of §2. With the differentiator's v̂ as the velocity, v̂ is an input
 /// here (its own states are not smooth: see [`ModeKind::Homogeneous`]); with measured

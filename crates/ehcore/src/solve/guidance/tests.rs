@@ -39,7 +39,7 @@ fn ssqrt(a: f64) -> f64 {
     a.signum() * a.abs().sqrt()
 }
 
-/// The servo plant and the backstepping-DOB law of SPEC §1–§3, written out again here
+/// The servo plant and the backstepping-DOB law (docs/model.md), written out again here
 /// (independent of the simulation code), on the states (x1, x2, x3, p[, r]). `v_ext` is the
 /// velocity estimate, held fixed (Levant) or None (measured: v = x2).
 fn servo_local(p: &Plant, m: &Model, g: &Gains, v_ext: Option<f64>, x: &[f64], dx: &mut [f64]) {
@@ -232,7 +232,7 @@ fn servo_measured_velocity_is_the_error_dynamics() {
     );
     show("measured velocity", &e, &modes);
     compare(&modes, &e, 0.01);
-    // exact states: the loop is the error system of SPEC §3.1 plus the DOB, −l0
+    // exact states: the loop is the error system (docs/model.md) plus the DOB, −l0
     let loop_modes: Vec<&Mode> = modes
         .iter()
         .filter(|m| m.kind != ModeKind::Homogeneous)
