@@ -2,6 +2,7 @@
 //! Rust runs.
 
 mod circuit;
+mod linear;
 
 use ehcore::batch::{batch_bytes, run_batch, run_batch_on, BatchError, Overrides};
 use ehcore::closed_loop::SIGNALS;
@@ -304,5 +305,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simulate_servo_batch, m)?)?;
     m.add_function(wrap_pyfunction!(servo_guidance, m)?)?;
     circuit::register(m)?;
+    linear::register(m)?;
     Ok(())
 }

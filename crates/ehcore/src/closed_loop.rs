@@ -901,6 +901,26 @@ impl<const L: usize> Group<L> {
         n
     }
 
+    /// The closed loop's derivatives at (t, x) without noise, the law evaluated (never held),
+    /// with the reference (yd, ẏd, ÿd, yd‴) and the load force d taken from `inputs` instead of
+    /// their signals when given; returns them with the (limited) u. For the linear analysis,
+    /// which checks its Jacobians against this.
+    pub fn derivatives(&self, t: f64, x: &X<L>, inputs: Option<([V<L>; 4], V<L>)>) -> (X<L>, V<L>) {
+        let mut sig = self.sig_exact(t, x);
+        if let Some((r, d)) = inputs {
+            sig.refs = Refs {
+                yd: r[0],
+                yd1: r[1],
+                yd2: r[2],
+                yd3: r[3],
+            };
+            sig.d = d;
+        }
+        let mut dx = [V::splat(0.0); NX];
+        let a = self.rhs::<0, true>(t, false, x, &sig, V::splat(0.0), None, &mut dx);
+        (dx, a.ctl.u)
+    }
+
     /// V1, V2, V3 of SPEC §4 from the true states and the true d.
     #[inline(always)]
     pub fn lyapunov(&self, x: &X<L>, a: &Aux<L>) -> [V<L>; 3] {

@@ -11,6 +11,7 @@ pub mod dob;
 pub mod implicit;
 pub mod lanes;
 pub mod levant;
+pub mod linear;
 pub mod metrics;
 pub mod rng;
 pub mod servo;

@@ -1,0 +1,85 @@
+//! Linear analysis of the servo: the loop matrices the step-size guidance builds
+//! ([`servo_loop_matrix`], [`sampled_loop_map`]) at an operating point chosen by the caller (a
+//! point of the run's own trajectory), and the closed loop's own right-hand side, against which
+//! the linearisation is checked by finite differences.
+
+use crate::closed_loop::{Group, NX};
+use crate::config::ServoConfig;
+use crate::lanes::V;
+use crate::stiffness::{sampled_loop_map, servo_loop_matrix, Loop, ServoOptions};
+use nalgebra::DMatrix;
+
+/// The matrices returned here (the bindings need no nalgebra of their own).
+pub type Matrix = DMatrix<f64>;
+
+/// Names of the closed loop's state vector, in the order of [`closed_loop_rhs`].
+pub const STATES: [&str; NX] = [
+    "x1", "x2", "x3", "xv", "z0", "z1", "z2", "p", "r", "ps", "f0", "f1", "f2", "f3", "pi", "pd",
+];
+
+/// The guidance's options at load pressure `x3` and spool opening `xv`, with v̂ = x2 (the
+/// differentiator has no derivative at e = 0) and the given control period.
+fn options(c: &ServoConfig, x3: f64, xv: f64, control_period: f64) -> ServoOptions {
+    ServoOptions {
+        x3,
+        xv,
+        measured_velocity: true,
+        control_period,
+        ..ServoOptions::from_config(c)
+    }
+}
+
+/// The loop with the law inside the right-hand side (continuous control) and the plant with u
+/// held, both linearised at (x3, xv). The state order of the first is that of
+/// [`servo_loop_matrix`]: (x1, x2, x3), then p and r (backstepping with its DOBs) or the PID's
+/// derivative filter and integral; the second is (x1, x2, x3).
+pub fn loop_matrices(c: &ServoConfig, x3: f64, xv: f64) -> (Loop, DMatrix<f64>, DMatrix<f64>) {
+    let (kind, closed) = servo_loop_matrix(&c.plant, &c.model, &c.gains, &options(c, x3, xv, 0.0));
+    let (_, held) = servo_loop_matrix(&c.plant, &c.model, &c.gains, &options(c, x3, xv, 1.0));
+    (kind, closed, held)
+}
+
+/// The one-period map of the sampled loop at period `t` (in the guidance's balanced
+/// coordinates: its eigenvalues are the loop's), or None when nothing sampled feeds back.
+pub fn sampled_map(c: &ServoConfig, x3: f64, xv: f64, t: f64) -> Option<DMatrix<f64>> {
+    sampled_loop_map(&c.plant, &c.model, &c.gains, &options(c, x3, xv, t), t)
+}
+
+/// The closed loop's derivatives of every state (see [`STATES`]) at (t, x) without noise, the
+/// law evaluated at x; `inputs` replaces the reference (yd, ẏd, ÿd, yd‴) and the load force d.
+/// Returns the derivatives and u.
+pub fn closed_loop_rhs(
+    c: &ServoConfig,
+    t: f64,
+    x: &[f64; NX],
+    inputs: Option<([f64; 4], f64)>,
+) -> ([f64; NX], f64) {
+    let g = Group::<1>::new([c]);
+    let xs = x.map(|v| V([v]));
+    let inputs = inputs.map(|(r, d)| (r.map(|v| V([v])), V([d])));
+    let (dx, u) = g.derivatives(t, &xs, inputs);
+    (dx.map(|v| v.0[0]), u.0[0])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn held_plant_matches_its_equations() {
+        let c = ServoConfig::paper();
+        let (_, _, a) = loop_matrices(&c, 0.0, 0.0);
+        let p = &c.plant;
+        assert_eq!(a[(0, 1)], 1.0);
+        assert!((a[(1, 0)] + p.k / p.m).abs() < 1e-12);
+        assert!((a[(2, 1)] + 4.0 * p.beta_e / p.vt * p.ap).abs() < 1e-6 * p.beta_e);
+    }
+
+    #[test]
+    fn rhs_of_the_plant_at_rest_is_the_load() {
+        let c = ServoConfig::paper();
+        let x = [0.0; NX];
+        let (dx, _) = closed_loop_rhs(&c, 0.0, &x, Some(([0.0; 4], 100.0)));
+        assert!((dx[1] + 100.0 / c.plant.m).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,91 @@
+//! Bindings for the linear analysis (ehcore::linear): loop matrices at an operating point, the
+//! sampled loop's one-period map and the closed loop's own right-hand side.
+
+use crate::servo_config;
+use ehcore::closed_loop::NX;
+use ehcore::linear::{closed_loop_rhs, loop_matrices, sampled_map, Matrix, STATES};
+use ehcore::stiffness::Loop;
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyArray2};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+fn to_numpy<'py>(py: Python<'py>, a: &Matrix) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((a.nrows(), a.ncols()), |(i, j)| a[(i, j)]).into_pyarray(py)
+}
+
+/// (kind, closed, held): the loop with the law inside ("plant" | "backstepping" | "pid") and
+/// the plant with u held, linearised at load pressure x3 and spool opening xv (v̂ = x2).
+#[pyfunction]
+fn servo_loop_matrices<'py>(
+    py: Python<'py>,
+    numbers: &Bound<'py, PyDict>,
+    texts: &Bound<'py, PyDict>,
+    tables: &Bound<'py, PyDict>,
+    x3: f64,
+    xv: f64,
+) -> PyResult<(
+    &'static str,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+)> {
+    let c = servo_config(numbers, texts, tables)?;
+    let (kind, closed, held) = loop_matrices(&c, x3, xv);
+    let kind = match kind {
+        Loop::Plant => "plant",
+        Loop::Backstepping => "backstepping",
+        Loop::Pid => "pid",
+    };
+    Ok((kind, to_numpy(py, &closed), to_numpy(py, &held)))
+}
+
+/// The sampled loop's one-period map at period t (balanced coordinates), or None.
+#[pyfunction]
+fn servo_sampled_map<'py>(
+    py: Python<'py>,
+    numbers: &Bound<'py, PyDict>,
+    texts: &Bound<'py, PyDict>,
+    tables: &Bound<'py, PyDict>,
+    x3: f64,
+    xv: f64,
+    period: f64,
+) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+    let c = servo_config(numbers, texts, tables)?;
+    Ok(sampled_map(&c, x3, xv, period).map(|m| to_numpy(py, &m)))
+}
+
+/// (dx, u): the closed loop's derivatives at (t, x) (x in the order of SERVO_STATES) without
+/// noise, the law evaluated at x; `refs` (yd, ẏd, ÿd, yd‴) and `d` replace the signals when given.
+#[pyfunction]
+#[pyo3(signature = (numbers, texts, tables, t, x, refs=None, d=None))]
+#[allow(clippy::too_many_arguments)]
+fn servo_rhs(
+    numbers: &Bound<'_, PyDict>,
+    texts: &Bound<'_, PyDict>,
+    tables: &Bound<'_, PyDict>,
+    t: f64,
+    x: Vec<f64>,
+    refs: Option<[f64; 4]>,
+    d: Option<f64>,
+) -> PyResult<(Vec<f64>, f64)> {
+    let c = servo_config(numbers, texts, tables)?;
+    let x: [f64; NX] = x.try_into().map_err(|v: Vec<f64>| {
+        PyValueError::new_err(format!("x has {} entries, not {NX}", v.len()))
+    })?;
+    let inputs = match (refs, d) {
+        (None, None) => None,
+        (Some(r), Some(d)) => Some((r, d)),
+        _ => return Err(PyValueError::new_err("give both refs and d, or neither")),
+    };
+    let (dx, u) = closed_loop_rhs(&c, t, &x, inputs);
+    Ok((dx.to_vec(), u))
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("SERVO_STATES", STATES.to_vec())?;
+    m.add_function(wrap_pyfunction!(servo_loop_matrices, m)?)?;
+    m.add_function(wrap_pyfunction!(servo_sampled_map, m)?)?;
+    m.add_function(wrap_pyfunction!(servo_rhs, m)?)?;
+    Ok(())
+}
