@@ -15,6 +15,9 @@ from .errors import ScenarioError
 from .result import Result
 from .scenario import Scenario
 from .simulate import BatchResult, simulate, simulate_batch
+from .linear import linearize  # noqa: E402  (python-control is needed only when called)
+from .frequency import frequency_response  # noqa: E402
+from .fit import fit  # noqa: E402
 
 __all__ = [
     "BatchResult",
@@ -22,6 +25,9 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "__version__",
+    "fit",
+    "frequency_response",
+    "linearize",
     "montecarlo",
     "simulate",
     "simulate_batch",

@@ -126,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
         except ImportError:
             continue
         getattr(module, fn)(sub)
+    for mod in ("linear", "frequency", "fit"):
+        __import__(f"ehpy.{mod}", fromlist=["add_parsers"]).add_parsers(sub)
     return p
 
 

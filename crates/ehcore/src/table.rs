@@ -56,8 +56,16 @@ impl Table {
         if self.t[i] > t {
             i = 0;
         }
+        // a few steps on from the hint, then a binary search (a logged input table has
+        // thousands of rows); the index found is the walk's
+        let mut walked = 0;
         while i + 1 < n - 1 && self.t[i + 1] <= t {
             i += 1;
+            walked += 1;
+            if walked == 4 {
+                i += self.t[i + 1..n - 1].partition_point(|&x| x <= t);
+                break;
+            }
         }
         *hint = i;
         let (t0, t1) = (self.t[i], self.t[i + 1]);
@@ -78,10 +86,8 @@ impl Table {
         if t > self.t[n - 1] {
             return self.v[n - 1];
         }
-        let mut i = 0;
-        while i + 1 < n && self.t[i + 1] < t {
-            i += 1;
-        }
+        // the first row from which the walk `while t[i + 1] < t` would stop
+        let i = self.t[1..].partition_point(|&x| x < t);
         *hint = i;
         let (t0, t1) = (self.t[i], self.t[(i + 1).min(n - 1)]);
         if t1 <= t0 {
