@@ -181,8 +181,8 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     loop and least squares.
 
     The scenario's controller becomes ``kind = "none"`` with the logged u as its table, the run
-    starts at the first sample (x1 = y[0], x3 = x3[0] when logged, the scenario's x0 otherwise)
-    and is saved at the data's samples (``sim.dt`` is refined to divide the data's step).
+    starts at the first sample from the scenario's ``plant.x0`` (set it to the rig's initial
+    state, or fit ``plant.x0_1`` / ``plant.x0_3`` as keys when it is not zero) and is saved at the data's samples (``sim.dt`` is refined to divide the data's step).
     Residuals are each channel minus the run, over the channel's standard deviation; the
     parameters are scaled by their starting values (the scenario's). Each iteration's
     finite-difference Jacobian is one :func:`ehpy.simulate_batch` of P + 1 runs. Standard errors
@@ -238,8 +238,8 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     cols, src = load_data(data)
     p0 = _check_keys(sc, list(keys))
     t, u, channels = _check_data(cols, src, len(p0))
-    run = replay_scenario(sc, t, u, x3_0=float(channels["x3"][0]) if "x3" in channels else None,
-                          y_0=float(channels["y"][0]))
+    # the start is the scenario's x0: a noisy first sample would bias the whole fit
+    run = replay_scenario(sc, t, u)
     names = list(p0)
     base = np.array([p0[k] for k in names])
     scale = {k: float(np.std(v)) or 1.0 for k, v in channels.items()}
