@@ -8,12 +8,11 @@ import math
 import subprocess
 import sys
 
+import ehpy
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
-
-import ehpy
 from ehpy.fit import fit
+from scipy.integrate import solve_ivp
 
 KEYS = ["plant.kv", "plant.beta_e", "plant.b"]
 TRUTH = {"plant.kv": 1.45e-5, "plant.beta_e": 1.5e9, "plant.b": 1300.0}
@@ -27,8 +26,8 @@ def scenario():
 def reference_data(duration=0.3, h=1e-4):
     """x1' = x2, m·x2' = Ap·x3 − k·x1 − b·x2, x3' = (4βe/Vt)(−Ap·x2 − Ctl·x3 + QL),
     QL = Cd·w·xv·ssqrt((Ps − sgn(xv)·x3)/ρ), xv = kv·u, u linear between the samples."""
-    p = dict(m=10.0, k=50.0, b=TRUTH["plant.b"], ap=4.812e-4, beta_e=TRUTH["plant.beta_e"], vt=6.2e-5,
-             ctl=2.48815e-14, w=5.2e-3, rho=840.0, cd=0.6, kv=TRUTH["plant.kv"], ps=12e6)
+    p = {"m": 10.0, "k": 50.0, "b": TRUTH["plant.b"], "ap": 4.812e-4, "beta_e": TRUTH["plant.beta_e"], "vt": 6.2e-5,
+             "ctl": 2.48815e-14, "w": 5.2e-3, "rho": 840.0, "cd": 0.6, "kv": TRUTH["plant.kv"], "ps": 12e6}
     t = np.arange(round(duration / h) + 1) * h
     u = 0.25 * np.sin(2 * np.pi * 31 * t) + 0.12 * np.sin(2 * np.pi * 233 * t + 1.0) + 0.1 * np.sin(2 * np.pi * 5 * t)
     c4 = 4 * p["beta_e"] / p["vt"]
@@ -114,7 +113,7 @@ def test_too_few_samples_and_unknown_keys(data):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "ehpy", *args], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "ehpy", *args], check=False, capture_output=True, text=True)
 
 
 def test_cli_writes_fit_json_and_png(tmp_path, data):

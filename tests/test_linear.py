@@ -10,10 +10,9 @@ import subprocess
 import sys
 import warnings
 
+import ehpy
 import numpy as np
 import pytest
-
-import ehpy
 from ehpy import _core, linear
 from ehpy.frequency import frequency_response
 
@@ -230,7 +229,7 @@ def test_bad_input_is_one_line():
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "ehpy", *args], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "ehpy", *args], check=False, capture_output=True, text=True)
 
 
 def test_cli_linearize_and_frequency_response(tmp_path):

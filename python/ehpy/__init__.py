@@ -12,12 +12,12 @@ from typing import Any
 
 from ._core import __version__
 from .errors import ScenarioError
+from .fit import fit
+from .frequency import frequency_response
+from .linear import linearize
 from .result import Result
 from .scenario import Scenario
 from .simulate import BatchResult, simulate, simulate_batch
-from .linear import linearize  # noqa: E402  (python-control is needed only when called)
-from .frequency import frequency_response  # noqa: E402
-from .fit import fit  # noqa: E402
 
 __all__ = [
     "BatchResult",

@@ -12,9 +12,13 @@ __all__ = [
     "SERVO_METRICS",
     "SERVO_NUMERIC_KEYS",
     "SERVO_SIGNALS",
+    "SERVO_STATES",
     "__version__",
     "circuit_guidance",
     "servo_guidance",
+    "servo_loop_matrices",
+    "servo_rhs",
+    "servo_sampled_map",
     "simulate_circuit",
     "simulate_circuit_batch",
     "simulate_servo_batch",
@@ -69,3 +73,36 @@ def simulate_circuit_batch(
     threads: int | None = None,
     progress: Callable[[int], Any] | None = None,
 ) -> dict[str, Any]: ...
+
+# --- linear analysis: src/linear.rs ---------------------------------------------------------------
+SERVO_STATES: list[str]
+
+# (kind "plant" | "backstepping" | "pid", closed-loop matrix with the law inside, held plant (3, 3))
+# linearised at load pressure x3 and spool xv, with v_hat = x2
+def servo_loop_matrices(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    x3: float,
+    xv: float,
+) -> tuple[str, npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
+# the sampled loop's one-period map (balanced coordinates) or None
+def servo_sampled_map(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    x3: float,
+    xv: float,
+    period: float,
+) -> npt.NDArray[np.float64] | None: ...
+# (dx, u) of the closed loop at (t, x), x in the order of SERVO_STATES; refs (yd and its first
+# three derivatives) and d replace the signals when both are given
+def servo_rhs(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    t: float,
+    x: list[float],
+    refs: list[float] | None = None,
+    d: float | None = None,
+) -> tuple[list[float], float]: ...

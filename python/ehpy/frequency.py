@@ -12,9 +12,10 @@ import json
 import math
 import os
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -163,8 +164,14 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
     >>> fr.gain.shape
     (1, 2)
     """
-    from .linear import LinearizationWarning, _as_scenario, _check_servo, linearize, require_control, \
-        tracking_response
+    from .linear import (
+        LinearizationWarning,
+        _as_scenario,
+        _check_servo,
+        linearize,
+        require_control,
+        tracking_response,
+    )
     from .simulate import simulate_batch
     require_control()
     sc = _as_scenario(sc)

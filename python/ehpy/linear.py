@@ -313,7 +313,7 @@ def loop_gain(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
 
 def to_statespace(m: Matrices, name: str) -> Any:
     control = require_control()
-    return control.ss(m.a, m.b, m.c, m.d, m.dt if m.dt > 0 else 0, inputs=m.inputs, outputs=m.outputs,
+    return control.ss(m.a, m.b, m.c, m.d, max(0, m.dt), inputs=m.inputs, outputs=m.outputs,
                       states=m.states, name=name)
 
 
@@ -410,7 +410,7 @@ class LoopSummary:
     def lines(self) -> list[str]:
         gm = "inf" if not np.isfinite(self.gain_margin) else f"{20 * math.log10(self.gain_margin):.2f} dB"
         pm = "inf" if not np.isfinite(self.phase_margin) else f"{self.phase_margin:.2f} deg"
-        out = ["discrete-time, period %.3g s" % self.dt if self.dt else "continuous-time"]
+        out = [f"discrete-time, period {self.dt:.3g} s" if self.dt else "continuous-time"]
         out.append("poles (%s):" % ("z" if self.dt else "1/s"))
         for p in sorted(self.poles, key=lambda z: -abs(z)):
             if p.imag < 0:
