@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -406,6 +406,7 @@ class LoopSummary:
     bandwidth: float
     stable: bool
     dt: float
+    notes: list[str] = field(default_factory=list)
 
     def lines(self) -> list[str]:
         gm = "inf" if not np.isfinite(self.gain_margin) else f"{20 * math.log10(self.gain_margin):.2f} dB"
@@ -453,7 +454,8 @@ def summarize(sc: Scenario | str | os.PathLike[str], at: float = 0.0) -> LoopSum
     ref = mag[0]
     below = np.nonzero(mag < ref / math.sqrt(2))[0]
     bw = float(w[below[0]]) if len(below) else math.inf
-    return LoopSummary(poles, float(gm), float(pm), float(wgc), float(wpc), bw, stable, float(cl.dt or 0.0))
+    return LoopSummary(poles, float(gm), float(pm), float(wgc), float(wpc), bw, stable, float(cl.dt or 0.0),
+                       list(cl.ehpy_notes))
 
 
 def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str], loop: str = "closed",
@@ -507,12 +509,13 @@ def cmd_linearize(args: Any) -> int:
         for note in sys.ehpy_notes:
             print("  note: " + note)
     else:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", LinearizationWarning)
+        with warnings.catch_warnings():
+            # python-control's own remarks (e.g. its margin method) are not the user's concern
+            warnings.simplefilter("ignore", UserWarning)
             s = summarize(sc, args.at)
         for line in s.lines():
             print("  " + line)
-        for note in {str(c.message) for c in caught}:
+        for note in s.notes:
             print("  note: " + note)
     if args.plot:
         bode_plot(sc, args.plot, args.loop, args.at)
