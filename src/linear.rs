@@ -11,6 +11,13 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+/// (kind, closed, held) as handed to Python.
+type LoopMatrices<'py> = (
+    &'static str,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+);
+
 fn to_numpy<'py>(py: Python<'py>, a: &Matrix) -> Bound<'py, PyArray2<f64>> {
     Array2::from_shape_fn((a.nrows(), a.ncols()), |(i, j)| a[(i, j)]).into_pyarray(py)
 }
@@ -25,11 +32,7 @@ fn servo_loop_matrices<'py>(
     tables: &Bound<'py, PyDict>,
     x3: f64,
     xv: f64,
-) -> PyResult<(
-    &'static str,
-    Bound<'py, PyArray2<f64>>,
-    Bound<'py, PyArray2<f64>>,
-)> {
+) -> PyResult<LoopMatrices<'py>> {
     let c = servo_config(numbers, texts, tables)?;
     let (kind, closed, held) = loop_matrices(&c, x3, xv);
     let kind = match kind {
