@@ -145,6 +145,80 @@ pub fn off_grid(points: impl Iterator<Item = f64>, dt: f64) -> Option<f64> {
 mod tests {
     use super::*;
 
+    /// The lookups as they were (a walk from the hint or from the start): the binary search
+    /// must find the same row, steps (repeated times) included.
+    fn walk(tb: &Table, t: f64, left: bool) -> f64 {
+        let n = tb.t.len();
+        if left {
+            if t <= tb.t[0] {
+                return tb.v[0];
+            }
+            if t > tb.t[n - 1] {
+                return tb.v[n - 1];
+            }
+            let mut i = 0;
+            while i + 1 < n && tb.t[i + 1] < t {
+                i += 1;
+            }
+            let (t0, t1) = (tb.t[i], tb.t[(i + 1).min(n - 1)]);
+            if t1 <= t0 {
+                return tb.v[i];
+            }
+            return tb.v[i] + (t - t0) / (t1 - t0) * (tb.v[i + 1] - tb.v[i]);
+        }
+        if t < tb.t[0] {
+            return tb.v[0];
+        }
+        if t >= tb.t[n - 1] {
+            return tb.v[n - 1];
+        }
+        let mut i = 0;
+        while i + 1 < n - 1 && tb.t[i + 1] <= t {
+            i += 1;
+        }
+        let (t0, t1) = (tb.t[i], tb.t[i + 1]);
+        if t1 == t0 {
+            return tb.v[i + 1];
+        }
+        tb.v[i] + (t - t0) / (t1 - t0) * (tb.v[i + 1] - tb.v[i])
+    }
+
+    #[test]
+    fn binary_search_finds_the_walks_row() {
+        let mut t = Vec::new();
+        let mut v = Vec::new();
+        for k in 0..200 {
+            let tk = (k / 2) as f64 * 0.01; // every time twice: steps
+            t.push(tk);
+            v.push(((k * 37) % 11) as f64);
+        }
+        let tb = Table::new(t, v).unwrap();
+        for j in 0..800 {
+            let x = -0.01 + j as f64 * 0.00093;
+            for left in [false, true] {
+                let mut h = 0;
+                let got = if left {
+                    tb.eval_left(x, &mut h)
+                } else {
+                    tb.eval_hint(x, &mut h)
+                };
+                assert_eq!(
+                    got.to_bits(),
+                    walk(&tb, x, left).to_bits(),
+                    "t = {x}, left = {left}"
+                );
+                // from a stale hint too
+                let mut h = 150;
+                if !left {
+                    assert_eq!(
+                        tb.eval_hint(x, &mut h).to_bits(),
+                        walk(&tb, x, false).to_bits()
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn steps_and_ramps() {
         let tb = Table::new(
