@@ -10,9 +10,8 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 import ehpy
+import numpy as np
 from ehpy.fit import replay
 
 
