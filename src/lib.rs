@@ -4,6 +4,7 @@
 
 mod circuit;
 mod convert;
+mod linear;
 mod servo;
 mod threads;
 
@@ -38,5 +39,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(status_text, m)?)?;
     servo::register(m)?;
     circuit::register(m)?;
+    linear::register(m)?;
     Ok(())
 }

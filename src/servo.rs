@@ -13,7 +13,7 @@ use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-fn servo_config(
+pub(crate) fn servo_config(
     numbers: &Bound<'_, PyDict>,
     texts: &Bound<'_, PyDict>,
     tables: &Bound<'_, PyDict>,

@@ -12,6 +12,9 @@ from typing import Any
 
 from ._core import __version__
 from .errors import ScenarioError
+from .fit import fit
+from .frequency import frequency_response
+from .linear import linearize
 from .result import Result
 from .scenario import Scenario
 from .simulate import BatchResult, simulate, simulate_batch
@@ -22,6 +25,9 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "__version__",
+    "fit",
+    "frequency_response",
+    "linearize",
     "montecarlo",
     "sensitivity",
     "simulate",

@@ -1,7 +1,7 @@
 """Step-size guidance (SPEC §7): the fastest modes of a scenario and what they mean for its
 method and dt, before a run.
 
-The estimates come from the Rust core (``ehcore::stiffness`` for servo and pump-fed scenarios:
+The estimates come from the Rust core (``ehcore::solve::guidance`` for servo and pump-fed scenarios:
 the eigenvalues of the loop the integrator advances, linearised at the mean load; ``ehcore::
 circuit::worst_case_modes`` for circuits: every valve open at zero flow, chambers empty). For
 each method the limit dt is ``0.8 · r / |λ|`` of the mode that sets it, r the method's stability

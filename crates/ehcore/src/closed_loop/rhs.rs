@@ -142,6 +142,26 @@ impl<const L: usize> Group<L> {
         }
     }
 
+    /// The closed loop's derivatives at (t, x) without noise, the law evaluated (never held),
+    /// with the reference (yd, ẏd, ÿd, yd‴) and the load force d taken from `inputs` instead of
+    /// their signals when given; returns them with the (limited) u. For the linear analysis,
+    /// which checks its Jacobians against this.
+    pub fn derivatives(&self, t: f64, x: &X<L>, inputs: Option<([V<L>; 4], V<L>)>) -> (X<L>, V<L>) {
+        let mut sig = self.sig_exact(t, x);
+        if let Some((r, d)) = inputs {
+            sig.refs = Refs {
+                yd: r[0],
+                yd1: r[1],
+                yd2: r[2],
+                yd3: r[3],
+            };
+            sig.d = d;
+        }
+        let mut dx = [V::splat(0.0); super::NX];
+        let a = self.rhs::<0, true>(t, false, x, &sig, V::splat(0.0), None, &mut dx);
+        (dx, a.ctl.u)
+    }
+
     /// Closed-loop derivatives. `held` is Some(u) when the controller is sampled (ZOH); with
     /// `AUX` false only ẋ3's two terms of the returned `Aux` are filled in.
     #[inline(always)]
