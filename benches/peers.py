@@ -1,7 +1,7 @@
 """The `paper` servo closed loop written the three ways a user would write it instead of ehpy
-(NumPy batch, numba, JAX jit+vmap), timed in one process against ehpy (SPEC §10).
+(NumPy batch, numba, JAX jit+vmap), timed in one process against ehpy (docs/performance.md).
 
-The loop (SPEC §1-§3, §7): backstepping-dob controller, velocity from the first-order Levant
+The loop (docs/model.md, docs/numerics.md): backstepping-dob controller, velocity from the first-order Levant
 differentiator (L = 50, λ1 = 1.5, λ0 = 1.1, z0(0) = y(0), z1(0) = 0, v = z1), DOB 1 (l0 = 1490,
 l3 = 0), sine reference 0.02 sin(2π·0.5 t), load d = 200 + 100 sin(2π t), fixed-step RK4 at
 dt = 1e-5 on the grid t_i = i·dt, controller and observers evaluated at every RK stage (their
@@ -31,7 +31,7 @@ import numpy as np
 
 DT = 1e-5
 
-# Paper parameters (SPEC §1, §2, §3.1, scenario `paper`)
+# Paper parameters (docs/model.md, scenario `paper`)
 PAPER = {
     "m": 10.0, "k": 50.0, "b": 1000.0, "ap": 4.812e-4, "beta_e": 1.8e9, "vt": 6.2e-5,
     "ctl": 2.48815e-14, "w": 5.2e-3, "rho": 840.0, "cd": 0.6, "kv": 1.33e-5, "ps": 12e6,

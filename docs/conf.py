@@ -27,7 +27,6 @@ extensions = [
     "sphinx.ext.mathjax",
     "numpydoc",
     "ehpy_keys",
-    "ehpy_docstrings",
 ]
 
 source_suffix = {".md": "myst-nb", ".rst": "restructuredtext"}

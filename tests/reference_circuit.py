@@ -1,4 +1,4 @@
-"""Independent SciPy reference of the pump / valve / cylinder circuit (SPEC §5).
+"""Independent SciPy reference of the pump / valve / cylinder circuit (docs/model.md, the circuit).
 
 Written from the specification only, never from ehpy code, so that the Rust core can be checked
 against it. Plain Python / NumPy / SciPy:
@@ -42,14 +42,14 @@ def _cyl(**over: Any) -> dict[str, Any]:
 
 
 def hydcyl() -> dict[str, Any]:
-    """SPEC §5 `hydcyl`: Q = 0.005, 0 on [0.04, 0.05); A = 0.001·t; t_end 0.1 s."""
+    """`hydcyl` (docs/model.md): Q = 0.005, 0 on [0.04, 0.05); A = 0.001·t; t_end 0.1 s."""
     area = ([0.0, 0.1], [0.0, 1e-4])
     return {"c2": C2, "flow": ([0.0, 0.04, 0.04, 0.05, 0.05], [QMAX, QMAX, 0.0, 0.0, QMAX]),
             "cylinders": [_cyl(area=area)], "rod": None, "t_end": 0.1}
 
 
 def hydcyl4() -> dict[str, Any]:
-    """SPEC §5 `hydcyl4`: Q 0.005 → 0.0025 on [0.05, 0.051]; A = 0.02·t; four cylinders."""
+    """`hydcyl4` (docs/model.md): Q 0.005 → 0.0025 on [0.05, 0.051]; A = 0.02·t; four cylinders."""
     area = ([0.0, 0.1], [0.0, 0.002])
     cyls = [_cyl(area=area), _cyl(k=K / 4, ac=AC / 4, area=area), _cyl(k=4 * K, ac=4 * AC, area=area),
             _cyl(beta=BETA / 1000, area=area)]
@@ -58,7 +58,7 @@ def hydcyl4() -> dict[str, Any]:
 
 
 def hydrod(t_end: float = 0.1) -> dict[str, Any]:
-    """SPEC §5 `hydrod` with constant pump flow Qmax and triangle valve areas (period 0.02 s,
+    """`hydrod` (docs/model.md) with constant pump flow Qmax and triangle valve areas (period 0.02 s,
     peak 1e-5 m²), A opening from 0 at t = 0, B closing from the peak at t = 0."""
     n = round(t_end / 0.01)
     tt = [0.01 * i for i in range(n + 1)]

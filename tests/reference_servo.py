@@ -1,4 +1,4 @@
-"""Independent SciPy reference of the servo closed loop (SPEC §1-§3, §7.3).
+"""Independent SciPy reference of the servo closed loop (docs/model.md, docs/numerics.md).
 
 Written from the specification only, never from ehpy code, so that the Rust core can be checked
 against it. Everything here is plain Python / NumPy / SciPy.
@@ -14,7 +14,7 @@ State layout of the closed loop:
 
 The smooth ``measured`` loop is integrated with ``scipy.integrate.solve_ivp`` at tight
 tolerances (:func:`simulate_reference`); the Levant loop has sign switches and is integrated with
-the SPEC's fixed-step RK4, controller evaluated at every stage (:func:`simulate_fixed_step`).
+the fixed-step RK4 of docs/numerics.md, controller evaluated at every stage (:func:`simulate_fixed_step`).
 """
 
 from __future__ import annotations
@@ -45,12 +45,12 @@ __all__ = [
 
 
 def paper_params(**overrides) -> dict:
-    """SPEC §1 plant defaults, §2 observer defaults and §3.1 gains, as one flat dict.
+    """Plant, observer and gain defaults of docs/keys.md, as one flat dict.
 
     Keyword arguments override entries (unknown keys are refused).
     """
     P = {
-        # plant (SPEC §1)
+        # plant (docs/model.md, Servo plant)
         "m": 10.0,
         "k": 50.0,
         "b": 1000.0,
@@ -67,7 +67,7 @@ def paper_params(**overrides) -> dict:
         # the controller's and observers' model of the plant: overrides of the plant keys above
         # (empty: the model equals the plant, as in the paper)
         "model": {},
-        # controller (SPEC §3.1)
+        # controller (docs/model.md, Controllers)
         "controller": "backstepping-dob",  # or "backstepping" (d_hat = D3_hat = 0)
         "k1": 350.0,
         "k2": 1700.0,
@@ -77,11 +77,11 @@ def paper_params(**overrides) -> dict:
         "eps": 1e-3,
         "velocity": "measured",  # or "levant"
         "u_max": math.inf,  # input limit: the valve (and DOB 2's model valve) see clip(u)
-        # Levant first-order differentiator (SPEC §2)
+        # Levant first-order differentiator (docs/model.md, Observers)
         "levant_l": 50.0,
         "levant_lambda1": 1.5,
         "levant_lambda0": 1.1,
-        # reference: sine (SPEC §7.3)
+        # reference: sine (docs/model.md, References and disturbances)
         "ref_offset": 0.0,
         "ref_amplitude": 0.02,
         "ref_frequency": 0.5,
@@ -208,7 +208,7 @@ def _model(P: dict) -> dict:
 
 
 def controller(t: float, s, P: dict) -> dict:
-    """Backstepping(-DOB) law of SPEC §3.1 at state s. Returns u and all intermediate terms."""
+    """Backstepping(-DOB) law of docs/model.md at state s. Returns u and all intermediate terms."""
     P = _model(P)
     x1, x2, x3, p, r = s[0], s[1], s[2], s[3], s[4]
     m, k, b, ap = P["m"], P["k"], P["b"], P["ap"]
@@ -262,7 +262,7 @@ def controller(t: float, s, P: dict) -> dict:
 
 
 def levant_rhs(z0: float, z1: float, y: float, L: float, lam1: float = 1.5, lam0: float = 1.1):
-    """First-order Levant differentiator (SPEC §2): returns (z0', z1'), sgn(0) = 0."""
+    """First-order Levant differentiator (docs/model.md, Observers): returns (z0', z1'), sgn(0) = 0."""
     e = z0 - y
     sg = _sgn0(e)
     return -lam1 * math.sqrt(L) * math.sqrt(abs(e)) * sg + z1, -lam0 * L * sg
@@ -394,7 +394,7 @@ def simulate_fixed_step(
     method: str = "rk4",
 ) -> dict:
     """Fixed-step integration (``rk4`` or ``euler``) on the grid t_i = i·dt, controller and
-    observers evaluated at every stage (SPEC §7). Works for both velocity sources.
+    observers evaluated at every stage (docs/numerics.md). Works for both velocity sources.
     Stores steps 0, save_every, 2·save_every, ... (and returns the same dict as
     :func:`simulate_reference`)."""
     P = paper_params() if P is None else P

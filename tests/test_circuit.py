@@ -1,4 +1,4 @@
-"""The pump / valve / cylinder circuit (SPEC §5) against an independent SciPy reference and the
+"""The pump / valve / cylinder circuit (docs/model.md, the circuit) against an independent SciPy reference and the
 physics it must obey.
 
 * Reference (tests/reference_circuit.py: brentq on p1, Radau at rtol 1e-11 restarted at every

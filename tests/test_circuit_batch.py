@@ -1,4 +1,4 @@
-"""Batches of circuit runs (SPEC §8.5 for ``model = "circuit"``, ehcore::circuit_batch).
+"""Batches of circuit runs (docs/api.md, simulate_batch, for ``model = "circuit"``; ehcore::circuit_batch).
 
 * A batch row equals the single ``ehpy.simulate`` run of the scenario with the same values,
   exactly (same code path per run): hydcyl4 with ``valve.cd`` (inherited by cylinders without

@@ -1,4 +1,4 @@
-"""The command line: outputs, exit codes, and one clear line for every bad input (SPEC §8.4)."""
+"""The command line: outputs, exit codes, and one clear line for every bad input (docs/cli.md)."""
 
 import os
 import subprocess

@@ -1,4 +1,4 @@
-"""The implicit method (SPEC §7: L-stable SDIRK2) and the step-size guidance (ehpy.guidance).
+"""The implicit method (docs/numerics.md: L-stable SDIRK2) and the step-size guidance (ehpy.guidance).
 
 - observed order 2 on smooth problems: the measured-velocity servo against the SciPy DOP853
   reference, hydcyl against a fine-step RK4;

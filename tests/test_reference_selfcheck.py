@@ -1,7 +1,7 @@
 """Self-checks of the SciPy reference (tests/reference_servo.py) against closed forms.
 
-These need no ehpy: they check that the reference implements SPEC §1-§3 by comparing its
-trajectories with results derived by hand from the SPEC formulas.
+These need no ehpy: they check that the reference implements docs/model.md by comparing its
+trajectories with results derived by hand from the formulas of docs/model.md.
 """
 
 import math
@@ -25,7 +25,7 @@ from scipy.linalg import expm
 
 
 def _z_matrix(P):
-    """Error dynamics of SPEC §3.1 with exact states: z' = A z (+ disturbance terms)."""
+    """Error dynamics of docs/model.md (the backstepping law) with exact states: z' = A z (+ disturbance terms)."""
     apm = P["ap"] / P["m"]
     return np.array(
         [
@@ -98,7 +98,7 @@ def test_dob2_error_matches_closed_form():
 
 
 def test_error_dynamics_exact_without_disturbance():
-    """No load and no DOB (d̂ = d = 0): the SPEC error dynamics z' = A z hold exactly, so
+    """No load and no DOB (d̂ = d = 0): the error dynamics of docs/model.md z' = A z hold exactly, so
     z(t) = expm(A t) z(0)."""
     P = paper_params(controller="backstepping", d_offset=0.0, d_amplitude=0.0)
     t = np.linspace(0.0, 0.05, 251)
@@ -113,14 +113,14 @@ def test_error_dynamics_exact_without_disturbance():
 
 
 def test_error_dynamics_with_dob_and_load():
-    """Paper load and DOB: z follows the SPEC error dynamics driven by the closed-form d̃,
+    """Paper load and DOB: z follows the error dynamics of docs/model.md driven by the closed-form d̃,
 
         z1' = −k1 z1 + z2
         z2' = −z1 − k2 z2 + (Ap/m) z3 − d̃/m
         z3' = −(Ap/m) z2 − k3 z3 + (c2/m − l0)·d̃/Ap
 
     The last term is there because α̇2 uses the model ẋ2 with d̂ in place of d and takes
-    d̂' ≈ 0 (SPEC §3.1), while with v = x2 truly d̂' = l0 d̃:
+    d̂' ≈ 0 (docs/model.md), while with v = x2 truly d̂' = l0 d̃:
     α̇2,model − α̇2,true = (c2 (d − d̂)/m − l0 d̃)/Ap, c2 = b − m(k1 + k2)."""
     P = paper_params()
     A = _z_matrix(P)

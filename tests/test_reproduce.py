@@ -1,4 +1,4 @@
-"""`ehpy reproduce` end to end, and the pump-fed servo (SPEC §6, §9)."""
+"""`ehpy reproduce` end to end, and the pump-fed servo (docs/model.md, docs/cli.md)."""
 
 import json
 import re

@@ -1,4 +1,4 @@
-"""The servo against closed forms, convergence orders and the paper's claim (SPEC §1-§4, §7)."""
+"""The servo against closed forms, convergence orders and the paper's claim (docs/model.md, docs/numerics.md)."""
 
 import math
 

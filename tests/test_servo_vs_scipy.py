@@ -1,6 +1,6 @@
 """ehpy's servo against the independent SciPy reference (tests/reference_servo.py).
 
-The reference is written from SPEC §1-§3 only. With measured velocity the closed loop is smooth,
+The reference is written from docs/model.md only. With measured velocity the closed loop is smooth,
 so ehpy's RK4 at dt = 1e-5 must agree with a tight-tolerance DOP853 solution to well below 1e-9 m
 (the RK4 truncation error there is ~1e-14 m). The Levant loop (the `paper` default) has sign
 switches and is compared with the reference's own fixed-step RK4 on the same grid.

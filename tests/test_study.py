@@ -1,4 +1,4 @@
-"""Monte-Carlo studies (SPEC §8.6): validation, sampling, rows vs single runs, failures, outputs, resume."""
+"""Monte-Carlo studies (docs/studies.md): validation, sampling, rows vs single runs, failures, outputs, resume."""
 
 import copy
 

@@ -1,4 +1,4 @@
-"""Monte-Carlo studies of circuit scenarios (SPEC §5, §8.6): validation, rows against single
+"""Monte-Carlo studies of circuit scenarios (docs/model.md, docs/studies.md): validation, rows against single
 runs, closed-form steady states, envelope, trajectories, resume, Dask, the built-in study.
 
 Independent checks: each row equals ``ehpy.simulate`` of the scenario replaced with that row's

@@ -31,7 +31,7 @@ __all__ = [
 
 
 def montecarlo(study: Any, client: Any = None, progress: bool = True, **kwargs: Any) -> Any:
-    """Runs a Monte-Carlo study file (SPEC §8.6); see ``ehpy.study.run_study``."""
+    """Runs a Monte-Carlo study file (docs/studies.md); see ``ehpy.study.run_study``."""
     from .study import run_study
     return run_study(study, client=client, progress=progress, **kwargs)
 

@@ -1,4 +1,4 @@
-"""The ehpy command line (SPEC §8.4). Exit codes: 0 ok, 2 bad input, 130 interrupted, 1 else."""
+"""The ehpy command line (docs/cli.md). Exit codes: 0 ok, 2 bad input, 130 interrupted, 1 else."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Step-size guidance (SPEC §7): the fastest modes of a scenario and what they mean for its
+"""Step-size guidance (docs/numerics.md): the fastest modes of a scenario and what they mean for its
 method and dt, before a run.
 
 The estimates come from the Rust core (``ehcore::stiffness`` for servo and pump-fed scenarios:

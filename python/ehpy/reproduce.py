@@ -1,4 +1,4 @@
-"""`ehpy reproduce`: the paper's figures, the pump-fed servo, and a report with numbers (SPEC §9)."""
+"""`ehpy reproduce`: the paper's figures, the pump-fed servo, and a report with numbers (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -87,7 +87,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
       "d̃' = −l0·d̃ + ḋ predicts.\n")
     w(f"![control input]({figs['control']})\n")
     w(f"![observers]({figs['observers']})\n")
-    w("## Stability (SPEC §4)\n")
+    w("## Stability (docs/model.md, Stability tooling)\n")
     for line in rep.lines():
         w(f"- {line}")
     within = numbers["sup_V3_within"]
@@ -100,7 +100,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
       + ("" if within else
          "The bound does not hold, and the reason is in the theorem, not in the simulation: the paper's error "
          "dynamics z3' = −(Ap/m)·z2 − k3·z3 assume α̇2 is exact, but α̇2 can only use the model estimate "
-         "ẋ2 ≈ (Ap·x3 − k·x1 − b·v − d̂)/m and d̂' ≈ 0 (SPEC §3.1). The exact equation carries "
+         "ẋ2 ≈ (Ap·x3 − k·x1 − b·v − d̂)/m and d̂' ≈ 0 (docs/model.md, the backstepping law). The exact equation carries "
          f"κ·d̃ with κ = (c2/m − l0)/Ap = {rep.kappa:.3g} (c2 = b − m(k1+k2)); the SciPy reference in the test "
          "suite confirms it to 1e-11. Completing the square on κ·z3·d̃ the same V3 needs "
          f"γ − κ²/(4k3) > 0, and for the paper's gains that is {rep.gamma_exact:.3g}: the Lyapunov argument "
@@ -118,7 +118,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
       "The piston velocity jumps at 0.04 s and 0.05 s: the piston is massless.\n")
     w(f"![Fig. 6]({figs['fig6']})\n")
     w("## Beyond the paper: the servo fed by the pump\n")
-    w("The servo's supply is the pump pressure p1 (SPEC §6; Q = 1e-3 m³/s, C2 = Q/Ps so p1 = 12 MPa with no "
+    w("The servo's supply is the pump pressure p1 (docs/model.md, the pump-fed servo; Q = 1e-3 m³/s, C2 = Q/Ps so p1 = 12 MPa with no "
       "draw, supply volume 1 L). The pump flow stops for 10 ms at 1.00 s, while the servo moves at its peak "
       "velocity. The controller assumes the nominal Ps.\n")
     w(f"![pump-fed]({figs['pump']})\n")
@@ -142,7 +142,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
       f"leaves as a {_fmt(p['pump_dob1']['steady_max_abs_e'])} m error and DOB 2 removes "
       f"({_fmt(p['pump_dob12']['steady_max_abs_e'])} m). A controller that divides by the measured supply "
       f"pressure instead of the nominal one removes nearly all of it ({_fmt(mp)} m).\n")
-    w("## Corrections to the paper's equations (SPEC §3.3)\n")
+    w("## Corrections to the paper's equations (docs/model.md, Corrections to the paper)\n")
     for a_, b_ in [("eq (6) `−(Ap − m)ẏd`, `+ d̃`", "`+ m·ÿd`, `+ d̂`"),
                    ("eq (7) `z3 = x3 − ẏd − ÿd − α2`", "`z3 = x3 − α2`"),
                    ("eq (9) `+ ÿd + α̇2`", "`+ α̇2`, and `− (Ap/m)·z2`, `− D̂3`"),

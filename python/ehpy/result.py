@@ -46,7 +46,7 @@ class Result:
     """One simulated run.
 
     ``r.t`` is the saved time grid, ``r["x1"]`` a signal (for circuits, per-cylinder signals
-    are 2-D, samples × cylinders), ``r.metrics`` the metrics of SPEC §8.3, ``r.status`` 0 when ok.
+    are 2-D, samples × cylinders), ``r.metrics`` the metrics of docs/metrics.md, ``r.status`` 0 when ok.
     """
 
     def __init__(self, t: np.ndarray, signals: Mapping[str, np.ndarray], metrics: Mapping[str, float],

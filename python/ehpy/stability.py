@@ -1,4 +1,4 @@
-"""The stability check of SPEC §4 (the paper's theorem, with the §3.3 corrections).
+"""The stability check (docs/model.md, Stability tooling: the paper's theorem with the corrections listed there).
 
 With exact states, V3 = ½(z1² + z2² + d̃² + z3²) obeys
 V̇3 ≤ −Ṽ30 + ḋmax²/(4γ),  Ṽ30 = k1z1² + k2(z2 + d̃/(2mk2))² + γ(|d̃| − ḋmax/(2γ))² + k3z3²,

@@ -1,4 +1,4 @@
-"""The pump / valve / cylinder / spring circuit of SPEC §5: scenario schema, validation and runs.
+"""The pump / valve / cylinder / spring circuit (docs/model.md): scenario schema, validation and runs.
 
 A circuit scenario (every key optional; the defaults are the Simulink example data and the
 ``hydcyl`` inputs)::
@@ -18,7 +18,7 @@ breakpoint in (0, t_end] must fall on the time grid i·dt. Cylinders are numbere
 (``cylinder[2].k``), metric names (``final_x_2``) and legends; per-cylinder signals are
 (samples × cylinders) arrays whose column ``i - 1`` holds cylinder ``i``.
 
-Signals of a result (SPEC §8.2): ``t``, ``q_pump``, ``p1`` (T,), and ``p2``, ``p3``, ``x``, ``v``,
+Signals of a result (docs/metrics.md): ``t``, ``q_pump``, ``p1`` (T,), and ``p2``, ``p3``, ``x``, ``v``,
 ``q``, ``area`` (T × cylinders); with a rod also ``z``, ``z_dot``, ``theta``, ``theta_dot`` (T,).
 Metrics: see :data:`METRIC_DOC`.
 """

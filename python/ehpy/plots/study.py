@@ -1,4 +1,4 @@
-"""Monte-Carlo study plots (SPEC §9): error envelope, ECDFs, metric vs each sampled parameter.
+"""Monte-Carlo study plots (docs/studies.md): error envelope, ECDFs, metric vs each sampled parameter.
 
 Circuit studies get the same three files for circuit quantities: bands of p1(t) and x_1(t) (the
 rod's z(t)), ECDFs and scatter plots of max_p1 and max_x_1 (max_z).

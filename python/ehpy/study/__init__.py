@@ -1,4 +1,4 @@
-"""Monte-Carlo robustness studies (SPEC §8.6): a study file, sampling, chunked runs, resume, Dask.
+"""Monte-Carlo robustness studies (docs/studies.md): a study file, sampling, chunked runs, resume, Dask.
 
 The package, in the order a study flows: :mod:`.spec` (the file, validated), :mod:`.distributions`
 and :mod:`.sampling` (the values), :mod:`.chunks` (runs of a sample range, their files),
@@ -55,7 +55,7 @@ shows p1(t) and x_1(t) (with a rod z(t)), ``summary.md`` the circuit metrics wit
 comparison, ``ecdf.png`` and ``scatter.png`` max_p1 and max_x_1 (max_z).
 
 Output in DIR: ``metrics.parquet`` (one row per sample × controller, sample-major: ``sample``,
-``controller``, each varied key, every metric of SPEC §8.3), ``summary.md`` (per controller
+``controller``, each varied key, every metric of docs/metrics.md), ``summary.md`` (per controller
 p5/p50/p95 of every metric over the successful runs, failure counts by status, and each other
 controller paired against the first: median and p95 of metric(B)/metric(A) per sample and the
 fraction of samples where A is better), ``envelope.png`` (percentile bands of e(t): from all runs

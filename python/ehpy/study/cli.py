@@ -13,7 +13,7 @@ def add_montecarlo_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Adds ``montecarlo STUDY.toml [--out DIR] [--threads N] [--scheduler ADDRESS] [--resume]
     [--chunk-size N]`` to an argparse subparsers object."""
     p = subparsers.add_parser(
-        "montecarlo", help="run a Monte-Carlo study (SPEC §8.6)",
+        "montecarlo", help="run a Monte-Carlo study (docs/studies.md)",
         description="Runs a Monte-Carlo study file (or a built-in study: " + ", ".join(builtin_study_names())
         + ") and writes metrics.parquet, summary.md and plots to DIR.")
     p.add_argument("study", metavar="STUDY.toml", help="study file or built-in study name")
