@@ -30,10 +30,51 @@ __all__ = [
 ]
 
 
-def montecarlo(study: Any, client: Any = None, progress: bool = True, **kwargs: Any) -> Any:
-    """Runs a Monte-Carlo study file (docs/studies.md); see ``ehpy.study.run_study``."""
+def montecarlo(study: Any, out: Any = None, client: Any = None, progress: bool = True, **kwargs: Any) -> Any:
+    """Run a Monte-Carlo study.
+
+    Parameters
+    ----------
+    study : str, path, dict or StudySpec
+        A study file, the name of a built-in study, or the study as a dict (the keys of the
+        study file, see docs/studies.md).
+    out : str or path, optional
+        The output directory: ``metrics.parquet``, ``summary.md``, the figures and the manifest
+        that lets ``resume=True`` complete an interrupted study. None (the default) writes
+        nothing: the study runs in a temporary directory, removed before returning, and the
+        returned Study holds the table, the summary and the kept trajectories (no figures).
+    client : distributed.Client or str, optional
+        A Dask client or scheduler address; the chunks then run as tasks on the cluster, with
+        the same numbers as a local run.
+    progress : bool, default True
+        Show a progress bar.
+    **kwargs
+        ``threads``, ``resume`` and ``chunk_size`` of :func:`ehpy.study.run_study`.
+
+    Returns
+    -------
+    ehpy.study.Study
+        ``metrics`` (a pandas DataFrame, one row per sample and controller), ``summary`` (the
+        text of summary.md), ``out`` (the paths written, None when nothing was) and ``spec``.
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid study, before any run starts.
+
+    Examples
+    --------
+    >>> study = {"scenario": "paper", "n": 4, "set": {"sim.t_end": 0.2, "sim.t_skip": 0.1},
+    ...          "vary": {"plant.m": {"dist": "uniform", "low": 8.0, "high": 12.0}}}
+    >>> st = ehpy.montecarlo(study, progress=False)
+    >>> len(st.metrics), st.out is None
+    (4, True)
+    """
+    if out is None:
+        from .study.runner import run_in_memory
+        return run_in_memory(study, client=client, progress=progress, **kwargs)
     from .study import run_study
-    return run_study(study, client=client, progress=progress, **kwargs)
+    return run_study(study, out=out, client=client, progress=progress, **kwargs)
 
 
 def sensitivity(study: Any, *args: Any, **kwargs: Any) -> Any:

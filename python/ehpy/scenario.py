@@ -76,9 +76,14 @@ class Scenario:
 
     @classmethod
     def from_arg(cls, arg: str) -> Scenario:
-        """A file path, or a built-in name when no such file exists."""
-        if Path(arg).exists() or arg.endswith(".toml"):
+        """A file path, or a built-in name when no such file exists (an argument with a suffix
+        or a directory part is always a path: a missing ``mine.tml`` is "no such file")."""
+        p = Path(arg)
+        if p.exists() or p.suffix or len(p.parts) > 1:
             return cls.load(arg)
+        if arg not in builtin_names():
+            raise ScenarioError(arg, "", "", "no such file, and not a built-in scenario; built-in: "
+                                + ", ".join(builtin_names()))
         return cls.builtin(arg)
 
     def replace(self, **changes: Any) -> Scenario:

@@ -4,13 +4,27 @@ nested table against a schema: the vocabulary every model's schema is written in
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 from collections.abc import Mapping
 from typing import Any
 
 from .errors import ScenarioError
 
-__all__ = ["Bool", "Num", "Tbl", "Text", "Vec", "in_range", "range_text", "resolve_section"]
+__all__ = ["Bool", "Num", "Tbl", "Text", "Vec", "did_you_mean", "in_range", "range_text", "resolve_section"]
+
+
+def did_you_mean(key: str, known: Any) -> str:
+    """"; did you mean X?" for the closest of known keys, or "" when none is close."""
+    known = list(known)
+    head, _, leaf = key.rpartition(".")
+    # a misspelt last part within the same table first, judged on that part alone
+    same = {k.rpartition(".")[2]: k for k in known if k.rpartition(".")[0] == head}
+    close = difflib.get_close_matches(leaf, list(same), n=1, cutoff=0.6)
+    if close:
+        return f"; did you mean {same[close[0]]}?"
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.8)
+    return f"; did you mean {close[0]}?" if close else ""
 
 
 class Num:
@@ -100,8 +114,10 @@ def resolve_section(schema: Mapping[str, Any], data: Any, source: str, prefix: s
     for k in data:
         if k not in schema:
             allowed = ", ".join(sorted(schema))
-            raise ScenarioError(source, f"{prefix}.{k}" if prefix else k, data[k],
-                                f"unknown key; allowed here: {allowed}")
+            full = f"{prefix}.{k}" if prefix else k
+            hint = did_you_mean(full, [f"{prefix}.{c}" if prefix else c for c in schema])
+            raise ScenarioError(source, full, data[k], f"unknown key{hint} allowed here: {allowed}"
+                                if hint else f"unknown key; allowed here: {allowed}")
     out: dict[str, Any] = {}
     for k, spec in schema.items():
         key = f"{prefix}.{k}" if prefix else k

@@ -14,6 +14,7 @@ from .errors import ScenarioError
 from .models.servo import SERVO_METRICS, SERVO_SIGNALS
 from .result import BatchResult, Result
 from .scenario import Scenario
+from .schema import did_you_mean
 
 __all__ = ["SERVO_METRICS", "SERVO_SIGNALS", "BatchResult", "simulate", "simulate_batch"]
 
@@ -80,8 +81,8 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
     n = None
     for k in overrides:
         if k not in allowed:
-            raise ScenarioError(sc.source, k, "override", "not a numeric scenario key; numeric keys: "
-                                + ", ".join(sorted(allowed)))
+            raise ScenarioError(sc.source, k, "override", "not a numeric scenario key"
+                                + (did_you_mean(k, allowed) or ";") + " numeric keys: " + ", ".join(sorted(allowed)))
         a = np.asarray(overrides[k], dtype=np.float64)
         if a.ndim != 1:
             raise ValueError(f"overrides[{k!r}] must be a 1-D array, got shape {a.shape}")

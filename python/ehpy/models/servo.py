@@ -3,9 +3,11 @@ same servo fed by a pump through a supply volume (``model = "pump-fed"``, the ``
 
 Both share one schema (every key optional, the defaults reproduce the paper) and one core entry
 (``simulate_servo_batch``); the core reads ``model`` to add the supply pressure state. The
-controller's plant model (``[controller.model]``) defaults to the scenario's own plant, so a
-later ``replace(**{"plant.m": 12.0})`` or a batch override of ``plant.m`` perturbs the true plant
-while the controller keeps its nominal model, as in a robustness study.
+controller's plant model (``[controller.model]``) defaults to the scenario's own plant. Every
+later change (``--set``, a study's ``[set]`` and ``[vary]``, ``replace``, batch overrides) of
+``plant.m`` perturbs the true plant while the controller keeps its nominal model, as in a
+robustness study; ``controller.model.m`` moves the controller's model only, and
+``plant+model.m`` moves both (docs/keys.md).
 """
 
 from __future__ import annotations
@@ -33,6 +35,15 @@ __all__ = ["PLANT_MODEL", "SERVO_METRICS", "SERVO_SCHEMA", "SERVO_SIGNALS", "Ser
 SERVO_SIGNALS: tuple[str, ...] = tuple(_CORE_SIGNALS)
 SERVO_METRICS: tuple[str, ...] = tuple(_CORE_METRICS)
 _X0 = re.compile(r"plant\.x0_([123])")
+# a change of "plant+model.m" sets plant.m and controller.model.m to the same value
+BOTH = "plant+model."
+
+
+def both_keys(key: str) -> tuple[str, str] | None:
+    """The two keys a ``plant+model.X`` key moves, or None for any other key."""
+    if key.startswith(BOTH) and key[len(BOTH):] in PLANT_MODEL:
+        return f"plant.{key[len(BOTH):]}", f"controller.model.{key[len(BOTH):]}"
+    return None
 
 PLANT_MODEL = {
     "m": Num(10.0, gt=0), "k": Num(50.0, ge=0), "b": Num(1000.0, ge=0), "ap": Num(4.812e-4, gt=0),
@@ -150,6 +161,14 @@ class ServoModel(Model):
 
     def set_key(self, raw: dict[str, Any], resolved: Mapping[str, Any], key: str, value: Any,
                 source: str) -> None:
+        both = both_keys(key)
+        if both:
+            for k in both:
+                set_dotted(raw, k, value, source)
+            return
+        if key.startswith(BOTH):
+            raise ScenarioError(source, key, value, "plant+model. takes a key of the controller's model: "
+                                + ", ".join(BOTH + k for k in PLANT_MODEL))
         x0 = _X0.fullmatch(key)
         if x0:
             plant = raw.setdefault("plant", {})
@@ -174,13 +193,19 @@ class ServoModel(Model):
     def batch(self, sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep: bool, threads: int | None,
               progress: Callable[[int], None] | None, first_index: int) -> BatchResult:
         numbers, texts, tables = sc.core_args()
-        out = simulate_servo_batch(numbers, texts, tables, list(overrides), columns(overrides, n), keep, threads,
+        core: dict[str, np.ndarray] = {}
+        for k, v in overrides.items():
+            for ck in both_keys(k) or (k,):
+                if ck in core:
+                    raise ScenarioError(sc.source, k, "override", f"moves {ck}, which is overridden too; keep one")
+                core[ck] = v
+        out = simulate_servo_batch(numbers, texts, tables, list(core), columns(core, n), keep, threads,
                                    progress, None, int(first_index))
         return BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], SERVO_METRICS,
                            SERVO_SIGNALS)
 
     def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
-        return sorted(SERVO_NUMERIC_KEYS)
+        return sorted([*SERVO_NUMERIC_KEYS, *(BOTH + k for k in PLANT_MODEL)])
 
     def metric_names(self, resolved: Mapping[str, Any]) -> list[str]:
         return list(SERVO_METRICS)
@@ -193,6 +218,7 @@ class ServoModel(Model):
         return servo_guidance(numbers, texts, tables)
 
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
+        key = (both_keys(key) or (key,))[0]
         if _X0.fullmatch(key):
             return Num(0.0)
         d: Any = SERVO_SCHEMA
@@ -203,6 +229,7 @@ class ServoModel(Model):
         return d if isinstance(d, Num) else None
 
     def nominal(self, resolved: Mapping[str, Any], key: str) -> float:
+        key = (both_keys(key) or (key,))[0]
         m = _X0.fullmatch(key)
         if m:
             return float(resolved["plant"]["x0"][int(m.group(1)) - 1])

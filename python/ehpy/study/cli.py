@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from .resume import default_out
 from .runner import run_study
-from .spec import builtin_study_names
+from .spec import builtin_study_names, load_study
 
 
 def add_montecarlo_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -29,8 +30,11 @@ def add_montecarlo_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     """Runs ``ehpy montecarlo``; ScenarioError and KeyboardInterrupt propagate to main()."""
-    st = run_study(args.study, out=args.out, client=args.scheduler, progress=True, threads=args.threads,
+    spec = load_study(args.study)
+    st = run_study(spec, out=args.out or default_out(spec), client=args.scheduler, progress=True, threads=args.threads,
                    resume=args.resume, chunk_size=args.chunk_size)
+    if args.resume and not st.runs_this_call:
+        print(f"{st.spec.name}: already complete in {st.out.dir}; nothing to run (summary and plots redrawn)")
     rate = st.runs_this_call / st.elapsed if st.elapsed > 0 else float("nan")
     print(f"{st.spec.name}: {st.spec.n_runs} runs ({st.runs_this_call} run now) in {st.elapsed:.1f} s"
           + (f", {rate:.0f} runs/s" if st.runs_this_call else ""))

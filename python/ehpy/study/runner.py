@@ -33,15 +33,20 @@ class Study:
         self.spec, self.metrics, self.summary, self.out = spec, metrics, summary, out
         self.runs_this_call, self.elapsed = runs, elapsed
 
+    _traj: dict[str, np.ndarray] | None = None  # held in memory when nothing was written
+
     def trajectories(self) -> dict[str, np.ndarray]:
         """The kept trajectories (keep = "trajectories"): t, sample, controller and each signal."""
-        if self.out.trajectories is None:
+        if self._traj is not None:
+            return dict(self._traj)
+        if self.out is None or self.out.trajectories is None:
             raise ValueError('this study kept metrics only ([output] keep = "metrics")')
         with np.load(self.out.trajectories) as z:
             return {k: z[k] for k in z.files}
 
     def __repr__(self) -> str:
-        return f"Study({self.spec.name!r}, rows={len(self.metrics)}, out={str(self.out.dir)!r})"
+        where = str(self.out.dir) if self.out is not None else None
+        return f"Study({self.spec.name!r}, rows={len(self.metrics)}, out={where!r})"
 
 
 class _Bar:
@@ -89,6 +94,20 @@ def run_study(study: Any, out: str | os.PathLike | None = None, client: Any = No
             cl.close()
 
 
+def run_in_memory(study: Any, **kwargs: Any) -> Study:
+    """:func:`run_study` without writing anything: it runs in a temporary directory, removed
+    before returning, and the Study holds its table, summary and trajectories (``out`` is None;
+    no figures are drawn)."""
+    import dataclasses
+    import tempfile
+    spec = dataclasses.replace(load_study(study), plots=False)
+    with tempfile.TemporaryDirectory(prefix="ehpy-study-") as tmp:
+        st = run_study(spec, out=Path(tmp) / "study", **kwargs)
+        traj = st.trajectories() if st.out.trajectories is not None else None
+    st.out, st._traj = None, traj
+    return st
+
+
 def _start(spec: StudySpec, out: str | os.PathLike | None, ex: Executor, progress: bool, resume: bool, chunk_size: int | None, t0: float) -> Study:
     outdir = Path(out) if out is not None else default_out(spec)
     paths = StudyPaths(dir=outdir, manifest=outdir / "study.json", metrics=outdir / "metrics.parquet",
@@ -97,6 +116,10 @@ def _start(spec: StudySpec, out: str | os.PathLike | None, ex: Executor, progres
     digest = spec.hash()
     manifest = _read_manifest(paths.manifest)
     if manifest is not None:
+        if not resume and manifest.get("hash") == digest and manifest.get("complete") and paths.metrics.is_file():
+            raise ScenarioError(str(outdir), "", "", f"already holds this study, complete ({manifest.get('runs', '?')} "
+                                "runs in metrics.parquet): nothing to run; pass --resume to redraw its summary "
+                                "and plots, or choose another --out")
         if not resume:
             raise ScenarioError(str(outdir), "", "", "already holds a study; pass --resume to complete it, "
                                 "or choose another --out")

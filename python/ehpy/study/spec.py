@@ -21,6 +21,7 @@ from ..errors import ScenarioError
 from ..models import Model
 from ..models.base import available_bytes
 from ..scenario import Scenario, builtin_names
+from ..schema import did_you_mean
 from .distributions import Dist, _int, _parse_dist
 from .sampling import SAMPLERS, sample_unit
 
@@ -213,7 +214,7 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
     if not isinstance(sarg, str) or not sarg:
         raise ScenarioError(source, "scenario", sarg, "must be a built-in scenario name or a file path")
     cand = Path(sarg) if Path(sarg).is_absolute() else base_dir / sarg
-    if cand.is_file() or sarg.endswith(".toml") or "/" in sarg:
+    if cand.is_file() or Path(sarg).suffix or "/" in sarg:
         if not cand.is_file():
             raise ScenarioError(source, "scenario", sarg, f"no such scenario file ({cand})")
         sc = Scenario.load(cand)
@@ -231,8 +232,10 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
         raise ScenarioError(source, "set", setv, "must be a table of dotted scenario keys")
     fixed = _flatten(setv, "", lambda v: "t" in v)
     if fixed:
-        # as if the file were edited: nothing pinned, so the controller's model follows the plant
-        sc = Scenario(sc.edited(copy.deepcopy(sc.raw), fixed, f"{source} [set]"), f"{source} [set]")
+        # the rule of every change (docs/keys.md): the controller keeps its nominal model
+        base = copy.deepcopy(sc.raw)
+        model.pin(base, sc.resolved)
+        sc = Scenario(sc.edited(base, fixed, f"{source} [set]"), f"{source} [set]")
         label += " + [set] " + ", ".join(f"{k} = {v!r}" for k, v in fixed.items())
     n = _int(source, "n", raw.get("n", 100), 1)
     seed = _int(source, "seed", raw.get("seed", 0), 0, 2 ** 63)
@@ -291,8 +294,8 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
     vary = []
     for key, spec in flat.items():
         if key not in numeric:
-            raise ScenarioError(source, f'vary."{key}"', spec, f"not a numeric {model.noun} "
-                                "key; numeric keys: " + ", ".join(listed))
+            raise ScenarioError(source, f'vary."{key}"', spec, f"not a numeric {model.noun} key"
+                                + (did_you_mean(key, listed) or ";") + " numeric keys: " + ", ".join(listed))
         if key == "noise.seed":
             raise ScenarioError(source, f'vary."{key}"', spec, "the study sets noise.seed per sample "
                                 "(from the study seed); vary another key")
