@@ -131,3 +131,42 @@ def test_rerunning_a_complete_study_says_it_is_complete(tmp_path, capsys):
     assert "already holds this study, complete (3 runs" in msg and "nothing to run" in msg, msg
     st = ehpy.montecarlo(STUDY, out=out, progress=False, resume=True)
     assert st.runs_this_call == 0
+
+
+@pytest.mark.parametrize("name", ["paper", "pump-fed", "hydcyl4", "hydrod"])
+def test_scenarios_show_all_lists_every_key_with_its_unit(name, capsys, tmp_path):
+    from ehpy import _toml as toml
+    assert cli.main(["scenarios", "show", name, "--all"]) == 0
+    text = capsys.readouterr().out
+    lines = {}
+    section = ""
+    for ln in text.splitlines():
+        if ln.startswith("["):
+            section = ln.strip("[]").replace("cylinder", "cylinder[i]") + "."
+        elif " = " in ln and not ln.startswith("#"):
+            lines[section + ln.split(" = ", 1)[0]] = ln
+    sc = ehpy.Scenario.builtin(name)
+    # every resolved key but the controller's model (which defaults to the plant) is written out
+    want = set()
+    for top, v in sc.resolved.items():
+        if isinstance(v, dict) and not set(v) <= {"t", "u", "y", "q", "a"}:
+            for k, x in v.items():
+                if not (isinstance(x, dict) and not set(x) <= {"t", "u", "y", "q", "a"}):
+                    want.add(f"{top}.{k}")
+        elif isinstance(v, list):
+            want |= {f"{top}[i].{k}" for k in v[0]}
+        else:
+            want.add(top)
+    for must in ("plant.u_max", "plant.valve_tau", "controller.kp", "controller.ki", "noise.position_std",
+                 "flow_disturbance.amplitude", "reference.table") if sc.model != "circuit" else ("valve.c1",):
+        assert must in want
+    assert want <= set(lines), sorted(want - set(lines))
+    # each with its unit where it has one
+    assert "# [V] " in lines.get("plant.u_max", "# [V] ") and "# [s] " in lines["sim.dt"]
+    if sc.model != "circuit":
+        assert "# [Pa] " in lines["plant.beta_e"] and "# [V/m] " in lines["controller.kp"]
+    # the file is a scenario, the same one
+    f = tmp_path / "all.toml"
+    f.write_text(text)
+    assert ehpy.Scenario.load(f).resolved == sc.resolved
+    assert toml.loads(text)  # plain TOML

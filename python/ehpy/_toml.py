@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Callable
 
 if sys.version_info >= (3, 11):
     import tomllib as _reader
@@ -57,9 +57,18 @@ def _is_table_value(v: Any) -> bool:
     return isinstance(v, dict) and "t" in v and len(v) == 2 and all(isinstance(x, list) for x in v.values())
 
 
-def dumps(data: Mapping[str, Any], inline: tuple[str, ...] = ()) -> str:
-    """A small TOML writer for scenario data (tables, arrays of tables, inline tables)."""
+def dumps(data: Mapping[str, Any], inline: tuple[str, ...] = (),
+          comment: Callable[[str], str | None] | None = None) -> str:
+    """A small TOML writer for scenario data (tables, arrays of tables, inline tables).
+
+    ``comment(dotted key)`` (an array's items spelt ``name[i].key``) may return a comment for the
+    end of that key's line."""
     lines: list[str] = []
+
+    def line(key: str, k: str, v: Any) -> str:
+        text = f"{_key(k)} = {_value(v)}"
+        note = comment(key) if comment is not None else None
+        return f"{text}  # {note}" if note else text
 
     def emit(d: Mapping[str, Any], path: list[str]) -> None:
         scalars = [(k, v) for k, v in d.items()
@@ -70,7 +79,7 @@ def dumps(data: Mapping[str, Any], inline: tuple[str, ...] = ()) -> str:
         if path and (scalars or not subs):
             lines.append(f"[{'.'.join(map(_key, path))}]")
         for k, v in scalars:
-            lines.append(f"{_key(k)} = {_value(v)}")
+            lines.append(line(".".join(path + [k]), k, v))
         if scalars or path:
             lines.append("")
         for k, v in subs:
@@ -79,7 +88,7 @@ def dumps(data: Mapping[str, Any], inline: tuple[str, ...] = ()) -> str:
             for item in items:
                 lines.append(f"[[{'.'.join(map(_key, path + [k]))}]]")
                 for kk, vv in item.items():
-                    lines.append(f"{_key(kk)} = {_value(vv)}")
+                    lines.append(line(".".join(path + [f"{k}[i]", kk]), kk, vv))
                 lines.append("")
 
     emit(data, [])

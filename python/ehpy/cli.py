@@ -53,12 +53,43 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     if args.action == "show":
         if not args.name:
             raise ScenarioError("scenarios show", "NAME", None, "give a built-in name: " + ", ".join(builtin_names()))
-        sys.stdout.write(builtin_text(args.name))
+        sys.stdout.write(_every_key(args.name) if args.all else builtin_text(args.name))
         return 0
     for name in builtin_names():
         first = next((ln[1:].strip() for ln in builtin_text(name).splitlines() if ln.startswith("#")), "")
         print(f"{name:10s} {first}")
     return 0
+
+
+def _every_key(arg: str) -> str:
+    """A scenario with every key written out, each with its unit and meaning as a comment."""
+    from ._toml import dumps
+    from .scenario import Scenario
+    from .units import DOC, family_of
+    sc = Scenario.from_arg(arg)
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in sc.resolved.items()}
+    foot = []
+    ctl = data.get("controller")
+    if isinstance(ctl, dict) and "model" in ctl:
+        ctl = data["controller"] = dict(ctl)
+        model = ctl.pop("model")
+        differ = {k: v for k, v in model.items() if v != sc.resolved["plant"][k]}
+        if differ:
+            ctl["model"] = differ
+        foot = ["# [controller.model]: the plant the controller and observers assume; every key not set there",
+                "# is the [plant] value (docs/keys.md: plant.m moves the true plant, controller.model.m the",
+                "# controller's model, plant+model.m both)."]
+    doc = DOC[family_of(sc.model)]
+
+    def note(key: str) -> str | None:
+        entry = doc.get(key)
+        if entry is None:
+            return None
+        unit, meaning = entry
+        return meaning if unit == "-" else f"[{unit}] {meaning}"
+
+    head = [f"# {sc.source}: every key, with its unit and meaning (docs/keys.md has defaults and bounds)", ""]
+    return "\n".join(head) + dumps(data, comment=note) + ("\n" + "\n".join(foot) + "\n" if foot else "")
 
 
 def cmd_stability(args: argparse.Namespace) -> int:
@@ -102,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scenarios", help="list the built-in scenarios, or show one as a file")
     s.add_argument("action", nargs="?", choices=["list", "show"], default="list")
     s.add_argument("name", nargs="?")
+    s.add_argument("--all", action="store_true",
+                   help="show: every key with its value, unit and meaning, not only the ones the file sets")
     s.set_defaults(func=cmd_scenarios)
 
     s = sub.add_parser("stability", help="the paper's stability condition, gamma and the ultimate bound, and the "

@@ -1,0 +1,266 @@
+"""Units and meanings of every scenario key, the one table behind the key reference of
+docs/keys.md, ``ehpy scenarios show NAME --all`` and the axis labels of the figures.
+
+``DOC[family][dotted key]`` is ``(unit, meaning)``; ``"-"`` means no unit. Defaults and bounds are
+not repeated here: :func:`rows` reads them from the schemas. :func:`drift` lists schema keys
+without an entry and entries the schema no longer has (the docs build fails on either).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+__all__ = ["DOC", "describe", "drift", "family_of", "flatten", "label", "load_schemas", "rows", "unit"]
+
+SECTIONS_LISTED = {"circuit": {"cylinder": "cylinder[i]"}}
+
+
+def load_schemas() -> dict[str, Mapping[str, Any]]:
+    """{model family: schema}; the only import of the package's schema locations."""
+    from ehpy.models.circuit import SCHEMA, VALVE_KEYS
+    from ehpy.models.servo import SERVO_SCHEMA
+
+    circuit = dict(SCHEMA)
+    # a [[cylinder]] table may carry its own valve keys (else the [valve] ones)
+    circuit["cylinder"] = {**SCHEMA["cylinder"], **{k: ("inherit", SCHEMA["valve"][k]) for k in VALVE_KEYS}}
+    return {"servo": SERVO_SCHEMA, "circuit": circuit}
+
+
+def flatten(family: str, schema: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """(dotted key, spec) in schema order; list sections get their ``[i]`` index."""
+    rename = SECTIONS_LISTED.get(family, {})
+    for k, v in schema.items():
+        name = rename.get(k, k) if not prefix else k
+        if isinstance(v, Mapping):
+            yield from flatten(family, v, prefix + name + ".")
+        else:
+            yield prefix + name, v
+
+
+# (unit, meaning). "-" for no unit.
+_PLANT = {
+    "m": ("kg", "moving mass (piston and load)"),
+    "k": ("N/m", "load spring stiffness"),
+    "b": ("N·s/m", "viscous damping"),
+    "ap": ("m²", "piston area"),
+    "beta_e": ("Pa", "effective bulk modulus of the oil"),
+    "vt": ("m³", "total volume of both chambers"),
+    "ctl": ("m³/(s·Pa)", "total leakage coefficient (internal plus half the external)"),
+    "w": ("m", "area gradient of the valve (port width)"),
+    "rho": ("kg/m³", "oil density"),
+    "cd": ("-", "discharge coefficient of the valve"),
+    "kv": ("m/V", "spool position per unit of control input"),
+    "ps": ("Pa", "supply pressure"),
+}
+_SIGNAL = {
+    "offset": ("{u}", "constant part"),
+    "amplitude": ("{u}", "amplitude of the sine part"),
+    "frequency": ("Hz", "frequency of the sine part"),
+    "phase": ("rad", "phase of the sine part"),
+    "step": ("{u}", "step added from step_time on"),
+    "step_time": ("s", "time of the step"),
+}
+
+DOC: dict[str, dict[str, tuple[str, str]]] = {"servo": {}, "circuit": {}}
+S = DOC["servo"]
+S.update({
+    "model": ("-", ('"servo" (constant supply) or "pump-fed" (supply from the [pump] section); '
+                   '"circuit" selects the circuit keys below')),
+    "sim.t_end": ("s", "end time of the run"),
+    "sim.dt": ("s", "integration step; every table breakpoint must be a multiple of it"),
+    "sim.method": ("-", "integrator: euler, rk4 or implicit (2-stage SDIRK)"),
+    "sim.save_every": ("steps", "store every n-th step (t = 0 included)"),
+    "sim.control_period": ("s", ("0: continuous controller; > 0 (a multiple of dt): sampled controller "
+                                "and observers, input held between samples")),
+    "sim.t_skip": ("s", "metrics are taken over t ≥ t_skip (skips the start-up transient)"),
+    "sim.force": ("-", "run even when the step-size guidance finds dt unstable for the method"),
+    "plant.u_max": ("V", "input limit: u is clipped to ±u_max (inf: no limit)"),
+    "plant.valve_tau": ("s", "spool time constant; 0: the spool follows u at once"),
+    "plant.x0": ("m, m/s, Pa", "initial state [x1, x2, x3]"),
+    "controller.kind": ("-", ("backstepping-dob (the paper's), backstepping (no observers), pid, "
+                             "or none (open loop, u from controller.u)")),
+    "controller.k1": ("1/s", "backstepping gain of the position error z1"),
+    "controller.k2": ("1/s", "backstepping gain of the velocity error z2"),
+    "controller.k3": ("1/s", "backstepping gain of the pressure error z3"),
+    "controller.l0": ("1/s", "gain of DOB 1 (force observer)"),
+    "controller.l3": ("1/s", "gain of DOB 2 (pressure-equation observer); 0: off"),
+    "controller.velocity": ("-", "levant (estimate v from the measured position) or measured (use x2)"),
+    "controller.levant_order": ("-", "order of the Levant differentiator, 1 or 2"),
+    "controller.levant_l": ("m/s² (order 1), m/s³ (order 2)",
+                            "Lipschitz constant: bound on |ÿ| (order 1) or on the jerk (order 2)"),
+    "controller.eps": ("-", "floor of the valve head in the law, as a fraction of Ps"),
+    "controller.supply": ("-", ("supply pressure the law uses: nominal (controller.model.ps) or "
+                               "measured (the pump pressure p1, pump-fed only)")),
+    "controller.kp": ("V/m", "PID proportional gain"),
+    "controller.ki": ("V/(m·s)", "PID integral gain"),
+    "controller.kd": ("V·s/m", "PID derivative gain"),
+    "controller.tf": ("s", "PID derivative filter time constant"),
+    "controller.kaw": ("-", "PID anti-windup back-calculation gain (relative to ki)"),
+    "controller.u": ("s, V", "open-loop input table {t = [...], u = [...]} (kind = none)"),
+    "reference.kind": ("-", "sine, smooth-step, constant or filtered"),
+    "reference.amplitude": ("m", "sine amplitude"),
+    "reference.frequency": ("Hz", "sine frequency"),
+    "reference.offset": ("m", "sine offset"),
+    "reference.phase": ("rad", "sine phase"),
+    "reference.from": ("m", "smooth-step start value"),
+    "reference.to": ("m", "smooth-step end value"),
+    "reference.t0": ("s", "smooth-step start time"),
+    "reference.duration": ("s", "smooth-step duration"),
+    "reference.value": ("m", "constant reference value"),
+    "reference.omega": ("rad/s", "bandwidth of the 4th-order prefilter (filtered)"),
+    "reference.table": ("s, m", ("piecewise-linear table {t = [...], y = [...]} fed through the "
+                                "prefilter (filtered)")),
+    "noise.position_std": ("m", "standard deviation of Gaussian noise on the measured position"),
+    "noise.position_bound": ("m", "half-width of uniform noise on the measured position"),
+    "noise.seed": ("-", "seed of the noise; run i of a batch draws from (seed, i)"),
+    "pump.c2": ("m³/(s·Pa)", "laminar pump leakage (pump-fed)"),
+    "pump.vs": ("m³", "supply volume; > 0 makes p1 a state, 0 an algebraic loop (pump-fed)"),
+    "pump.beta": ("Pa", "bulk modulus of the supply volume (pump-fed)"),
+    "pump.q_scale": ("-", "factor on the pump flow table (pump-fed)"),
+    "pump.flow": ("s, m³/s", "pump flow table {t = [...], q = [...]} (pump-fed)"),
+})
+for k, (unit, meaning) in _PLANT.items():
+    S[f"plant.{k}"] = (unit, f"{meaning} (true plant)")
+    S[f"controller.model.{k}"] = (unit, (f"{meaning}, as the controller and observers assume it "
+                                        f"(default: plant.{k})"))
+for section, u, what in (("disturbance", "N", "load force d(t)"),
+                         ("flow_disturbance", "m³/s", "lumped flow disturbance qd(t)")):
+    for k, (unit, meaning) in _SIGNAL.items():
+        S[f"{section}.{k}"] = (unit.format(u=u), f"{what}: {meaning}")
+
+C = DOC["circuit"]
+C.update({
+    "model": ("-", '"circuit"'),
+    "sim.t_end": ("s", "end time of the run"),
+    "sim.dt": ("s", "integration step; every table breakpoint must be a multiple of it"),
+    "sim.method": ("-", "integrator: euler, rk4 or implicit (2-stage SDIRK)"),
+    "sim.save_every": ("steps", "store every n-th step (t = 0 included)"),
+    "sim.t_skip": ("s", "metrics are taken over t ≥ t_skip"),
+    "sim.force": ("-", "run even when the step-size guidance finds dt unstable for the method"),
+    "pump.c2": ("m³/(s·Pa)", "laminar pump leakage C2"),
+    "pump.flow": ("s, m³/s", "pump flow table {t = [...], q = [...]} (or one number)"),
+    "valve.cd": ("-", "discharge coefficient of the control valves"),
+    "valve.rho": ("kg/m³", "oil density"),
+    "valve.c1": ("m³/(s·Pa)", "laminar conductance of the line valve → cylinder"),
+    "valve.area": ("s, m²", "valve opening table {t = [...], a = [...]} (or one number)"),
+    "cylinder[i].k": ("N/m", "spring stiffness (not with a [rod])"),
+    "cylinder[i].ac": ("m²", "piston area"),
+    "cylinder[i].v30": ("m³", "chamber volume at x = 0"),
+    "cylinder[i].beta": ("Pa", "bulk modulus of the chamber oil"),
+    "cylinder[i].p3_0": ("Pa", ("initial chamber pressure (with a [rod]: default the holding pressure "
+                               "g·m/(2·ac))")),
+    "cylinder[i].cd": ("-", "this cylinder's own valve discharge coefficient"),
+    "cylinder[i].rho": ("kg/m³", "this cylinder's own oil density"),
+    "cylinder[i].c1": ("m³/(s·Pa)", "this cylinder's own line conductance"),
+    "cylinder[i].area": ("s, m²", "this cylinder's own valve opening table"),
+    "rod.m": ("kg", "rod mass"),
+    "rod.inertia": ("kg·m²", "rod moment of inertia about its centre"),
+    "rod.length": ("m", "distance between the two cylinders"),
+    "rod.g": ("m/s²", "gravity"),
+})
+
+
+def _g(x: float) -> str:
+    if isinstance(x, float) and math.isinf(x):
+        return "inf"
+    return f"{x:g}"
+
+
+def describe(spec: Any) -> tuple[str, str]:
+    """(default, allowed) of one schema entry, read from the entry itself."""
+    inherit = isinstance(spec, tuple) and spec[0] == "inherit"
+    if inherit:
+        spec = spec[1]
+    cls = type(spec).__name__
+    if cls == "Num":
+        default = _g(spec.default)
+        kind = "integer" if spec.integer else "number"
+        if spec.choices is not None:
+            allowed = " or ".join(str(c) for c in spec.choices)
+        elif spec.gt is not None:
+            allowed = f"{kind} > {_g(spec.gt)}"
+        elif spec.ge is not None:
+            allowed = f"{kind} ≥ {_g(spec.ge)}"
+        else:
+            allowed = kind
+        if spec.inf:
+            allowed += ", or inf"
+    elif cls == "Text":
+        default = f'"{spec.default}"'
+        allowed = " | ".join(f'"{c}"' for c in spec.choices)
+    elif cls == "Bool":
+        default = "true" if spec.default else "false"
+        allowed = "true | false"
+    elif cls == "Vec":
+        default = "[" + ", ".join(_g(x) for x in spec.default) + "]"
+        allowed = f"{len(spec.default)} numbers"
+    elif cls == "Tbl":
+        d = spec.default or {}
+        default = "{" + ", ".join(f"{k} = [{', '.join(_g(x) for x in v)}]" for k, v in d.items()) + "}"
+        allowed = f"table {{t, {spec.col}}}, t not decreasing"
+    else:
+        raise TypeError(f"unknown schema entry {spec!r}")
+    if inherit:
+        default = "the [valve] value"
+    return default, allowed
+
+
+def rows(family: str) -> list[tuple[str, str, str, str, str]]:
+    """(key, unit, default, allowed, meaning) for every key of one schema."""
+    schema = load_schemas()[family]
+    doc = DOC[family]
+    out = []
+    for key, spec in flatten(family, schema):
+        unit, meaning = doc[key]
+        default, allowed = describe(spec)
+        if key.startswith("controller.model."):
+            default = f"plant.{key.rsplit('.', 1)[1]}"
+        out.append((key, unit, default, allowed, meaning))
+    return out
+
+
+def drift() -> list[str]:
+    """Schema keys without a DOC entry, and DOC entries the schema no longer has."""
+    problems = []
+    for family, schema in load_schemas().items():
+        keys = [k for k, _ in flatten(family, schema)]
+        problems += [f"{family} key {k!r} has no unit/meaning entry in ehpy/units.py"
+                     for k in keys if k not in DOC[family]]
+        problems += [f"{family} key {k!r} is documented in ehpy/units.py but not in the schema"
+                     for k in DOC[family] if k not in keys]
+    return problems
+
+
+
+
+def family_of(model: str) -> str:
+    """The DOC family of a scenario's ``model``."""
+    return "circuit" if model == "circuit" else "servo"
+
+
+def _doc_key(family: str, key: str) -> str:
+    """The DOC key of a dotted key as the front spells it: ``cylinder[2].k`` -> ``cylinder[i].k``,
+    ``plant.x0_1`` -> ``plant.x0``, ``plant+model.m`` -> ``plant.m``."""
+    key = re.sub(r"^cylinder\[\d+\]\.", "cylinder[i].", key)
+    key = re.sub(r"^plant\.x0_[123]$", "plant.x0", key)
+    return "plant." + key[len("plant+model."):] if key.startswith("plant+model.") else key
+
+
+def unit(key: str, family: str = "servo") -> str | None:
+    """The unit of a key ("-" for none), or None for a key the table does not know."""
+    entry = DOC[family].get(_doc_key(family, key))
+    if entry is None:
+        return None
+    u = entry[0]
+    if key.startswith("plant.x0_"):
+        u = [p.strip() for p in u.split(",")][int(key[-1]) - 1]
+    return u
+
+
+def label(key: str, family: str = "servo") -> str:
+    """An axis label: the key with its unit in brackets when it has one."""
+    u = unit(key, family)
+    return f"{key} [{u}]" if u and u != "-" else key
