@@ -170,3 +170,58 @@ def test_scenarios_show_all_lists_every_key_with_its_unit(name, capsys, tmp_path
     f.write_text(text)
     assert ehpy.Scenario.load(f).resolved == sc.resolved
     assert toml.loads(text)  # plain TOML
+
+
+# ---------------------------------------------------------------------------------------------
+# tables with units
+
+
+def test_result_to_pandas_has_every_signal_and_its_units():
+    r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**SHORT))
+    df = r.to_pandas()
+    assert df.index.name == "t"
+    np.testing.assert_array_equal(df.index.to_numpy(), r.t)
+    for k in r.signals:
+        np.testing.assert_array_equal(df[k].to_numpy(), r[k])
+    # units as docs/metrics.md lists them
+    assert {k: df.attrs["units"][k] for k in ("t", "x1", "x2", "x3", "u", "d_hat", "qs")} == {
+        "t": "s", "x1": "m", "x2": "m/s", "x3": "Pa", "u": "V", "d_hat": "N", "qs": "m³/s"}
+    assert set(df.attrs["long_names"]) >= set(r.signals)
+    assert df.attrs["metrics"] == r.metrics and df.attrs["status"] == 0
+    c = ehpy.simulate(ehpy.Scenario.builtin("hydcyl4").replace(**{"sim.t_end": 0.01}))
+    dc = c.to_pandas()
+    np.testing.assert_array_equal(dc["x_3"].to_numpy(), c["x"][:, 2])
+    assert dc.attrs["units"]["p3_2"] == "Pa" and "cylinder 2" in dc.attrs["long_names"]["p3_2"]
+
+
+def test_batch_to_xarray_has_trajectories_units_and_long_names():
+    sc = ehpy.Scenario.builtin("paper").replace(**SHORT)
+    m = np.array([8.0, 12.0])
+    b = ehpy.simulate_batch(sc, {"plant.m": m}, keep="trajectories")
+    ds = b.to_xarray()
+    assert ds.sizes["run"] == 2 and ds.sizes["t"] == len(b.t)
+    np.testing.assert_array_equal(ds["e"].values, b.trajectories["e"])
+    np.testing.assert_array_equal(ds["plant.m"].values, m)
+    np.testing.assert_array_equal(ds["rmse_e"].values, b["rmse_e"])
+    assert ds["e"].attrs == {"units": "m", "long_name": "tracking error x1 - yd"}
+    assert ds["plant.m"].attrs["units"] == "kg" and ds["rmse_e"].attrs["units"] == "m"
+    assert ds["t"].attrs["units"] == "s"
+    # circuits: per-cylinder trajectories over a cylinder dimension
+    c = ehpy.simulate_batch(ehpy.Scenario.builtin("hydcyl4").replace(**{"sim.t_end": 0.01}),
+                            {"cylinder[1].k": np.array([4e4, 5e4])}, keep="trajectories").to_xarray()
+    assert c["x"].dims == ("run", "t", "cylinder") and list(c["cylinder"].values) == [1, 2, 3, 4]
+    assert c["cylinder[1].k"].attrs["units"] == "N/m" and c["p1"].attrs["units"] == "Pa"
+
+
+def test_study_metrics_parquet_carries_units(tmp_path):
+    import json
+
+    import pyarrow.parquet as pq
+    st = ehpy.montecarlo(STUDY, out=tmp_path / "out", progress=False)
+    schema = pq.read_schema(st.out.metrics)
+    assert schema.field("rmse_e").metadata[b"unit"] == b"m"
+    assert schema.field("plant.m").metadata[b"unit"] == b"kg"
+    meta = json.loads(schema.metadata[b"ehpy"])
+    assert meta["units"]["max_abs_u"] == "V" and meta["long_names"]["plant.m"].startswith("moving mass")
+    # the table itself is unchanged
+    assert list(pq.read_table(st.out.metrics).to_pandas()["rmse_e"]) == list(st.metrics["rmse_e"])

@@ -110,19 +110,43 @@ class Result:
             raise ValueError(f"{path}: unknown result format {p.suffix!r}; use .npz or .csv")
 
     def to_xarray(self) -> Any:
-        """An xarray.Dataset over time (and cylinder for circuits); needs xarray installed."""
-        try:
-            import xarray as xr
-        except ImportError as e:  # pragma: no cover - depends on the environment
-            raise ImportError("Result.to_xarray needs xarray: pip install xarray") from e
+        """An xarray.Dataset over time (and cylinder for circuits); needs xarray installed.
+
+        Each variable carries ``units`` and ``long_name`` attributes; the Dataset carries the
+        metrics (``metric_<name>``), ``status`` and the scenario text."""
+        xr = _need("xarray", "Result.to_xarray")
         data = {}
         for k, v in self.signals.items():
             data[k] = ("t", v) if v.ndim == 1 else (("t", "cylinder"), v)
-        ds = xr.Dataset(data, coords={"t": self.t})
+        coords: dict[str, Any] = {"t": self.t}
+        if any(v.ndim == 2 for v in self.signals.values()):
+            n_cyl = next(v.shape[1] for v in self.signals.values() if v.ndim == 2)
+            coords["cylinder"] = np.arange(1, n_cyl + 1)
+        ds = xr.Dataset(data, coords=coords)
+        for name in ds.variables:
+            ds[name].attrs.update(_attrs(str(name)))
         ds.attrs.update({f"metric_{k}": v for k, v in self.metrics.items()})
         ds.attrs["status"] = self.status
         ds.attrs["scenario"] = self.scenario_text
         return ds
+
+    def to_pandas(self) -> Any:
+        """The signals as a pandas DataFrame indexed by time (a per-cylinder signal ``x`` as the
+        columns ``x_1``, ``x_2``, …).
+
+        ``df.attrs`` holds ``units`` and ``long_names`` (column -> text), ``metrics``, ``status``
+        and ``scenario``."""
+        pd = _need("pandas", "Result.to_pandas")
+        cols: dict[str, np.ndarray] = {}
+        for k, v in self.signals.items():
+            if v.ndim == 1:
+                cols[k] = v
+            else:
+                cols.update({f"{k}_{j + 1}": v[:, j] for j in range(v.shape[1])})
+        df = pd.DataFrame(cols, index=pd.Index(self.t, name="t"))
+        df.attrs.update(_table_attrs(["t", *cols]))
+        df.attrs.update({"metrics": dict(self.metrics), "status": self.status, "scenario": self.scenario_text})
+        return df
 
 
 class BatchResult:
@@ -153,10 +177,65 @@ class BatchResult:
         return self.metrics["status"]
 
     def to_pandas(self) -> Any:
-        import pandas as pd
-        return pd.DataFrame(self.metrics)
+        """The metric table as a pandas DataFrame, one row per run: the overridden keys, then
+        every metric. ``df.attrs`` holds ``units`` and ``long_names`` (column -> text)."""
+        pd = _need("pandas", "BatchResult.to_pandas")
+        df = pd.DataFrame(self.metrics)
+        df.attrs.update(_table_attrs(list(df.columns)))
+        return df
+
+    def to_xarray(self) -> Any:
+        """The batch as an xarray.Dataset over ``run`` (and ``t``, and ``cylinder`` for a
+        circuit's per-cylinder signals): the overridden keys and the metrics per run, and the
+        kept trajectories. Each variable carries ``units`` and ``long_name`` attributes, and
+        ``invalid`` runs their reasons in the Dataset's attributes. Needs xarray."""
+        xr = _need("xarray", "BatchResult.to_xarray")
+        n = len(self.metrics)
+        data: dict[str, Any] = {name: ("run", self.metrics[name]) for name in self.metrics.dtype.names}
+        coords: dict[str, Any] = {"run": np.arange(n)}
+        if self.t is not None and self.trajectories:
+            coords["t"] = self.t
+            for k, v in self.trajectories.items():
+                data[k] = (("run", "t"), v) if v.ndim == 2 else (("run", "t", "cylinder"), v)
+                if v.ndim == 3:
+                    coords["cylinder"] = np.arange(1, v.shape[2] + 1)
+        ds = xr.Dataset(data, coords=coords)
+        for name in ds.variables:
+            ds[name].attrs.update(_attrs(str(name)))
+        ds.attrs["invalid"] = "; ".join(f"run {i}: {m}" for i, m in sorted(self.invalid.items()))
+        return ds
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name in self.metrics.dtype.names:
             return self.metrics[name]
         return self.trajectories[name]
+
+
+def _need(module: str, what: str) -> Any:
+    import importlib
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError(f"{what} needs {module}: pip install {module}") from e
+
+
+def _attrs(name: str) -> dict[str, str]:
+    """xarray attributes (CF names) of a signal, metric, key or coordinate."""
+    from .units import quantity
+    if name == "run":
+        return {"long_name": "run index"}
+    if name == "cylinder":
+        return {"long_name": "cylinder number (from 1)"}
+    q = quantity(name)
+    return {} if q is None else {"units": q[0], "long_name": q[1]}
+
+
+def _table_attrs(columns: Sequence[str]) -> dict[str, dict[str, str]]:
+    """``units`` and ``long_names`` of a table's columns, for DataFrame.attrs and Parquet metadata."""
+    from .units import quantity
+    units, names = {}, {}
+    for c in columns:
+        q = quantity(str(c))
+        if q is not None:
+            units[str(c)], names[str(c)] = q
+    return {"units": units, "long_names": names}

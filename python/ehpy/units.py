@@ -13,7 +13,8 @@ import re
 from collections.abc import Iterator, Mapping
 from typing import Any
 
-__all__ = ["DOC", "describe", "drift", "family_of", "flatten", "label", "load_schemas", "rows", "unit"]
+__all__ = ["DOC", "METRICS", "SIGNALS", "describe", "drift", "family_of", "flatten", "label", "load_schemas",
+           "quantity", "rows", "unit"]
 
 SECTIONS_LISTED = {"circuit": {"cylinder": "cylinder[i]"}}
 
@@ -261,6 +262,65 @@ def unit(key: str, family: str = "servo") -> str | None:
 
 
 def label(key: str, family: str = "servo") -> str:
-    """An axis label: the key with its unit in brackets when it has one."""
-    u = unit(key, family)
+    """An axis label: the key (or signal, or metric) with its unit in brackets when it has one."""
+    q = quantity(key, family)
+    u = q[0] if q else None
     return f"{key} [{u}]" if u and u != "-" else key
+
+
+# signals and metrics of a result (docs/metrics.md): name -> (unit, long name)
+SIGNALS: dict[str, tuple[str, str]] = {
+    "t": ("s", "time"),
+    "x1": ("m", "piston position"), "x2": ("m/s", "piston velocity"), "x3": ("Pa", "load pressure"),
+    "xv": ("m", "spool position"), "yd": ("m", "reference position"),
+    "e": ("m", "tracking error x1 - yd"), "u": ("V", "controller output (before the input limit)"),
+    "v_hat": ("m/s", "velocity estimate"), "d": ("N", "load force"), "d_hat": ("N", "load force estimate (DOB 1)"),
+    "d3_hat": ("Pa/s", "pressure-equation disturbance estimate (DOB 2)"),
+    "V1": ("-", "Lyapunov function V1"), "V2": ("-", "Lyapunov function V2"), "V3": ("-", "Lyapunov function V3"),
+    "ps": ("Pa", "supply pressure"), "qs": ("m³/s", "supply flow drawn by the valve"),
+    "q_pump": ("m³/s", "pump flow"), "p1": ("Pa", "pump pressure"),
+    "p2": ("Pa", "line pressure"), "p3": ("Pa", "chamber pressure"), "x": ("m", "piston position"),
+    "v": ("m/s", "piston velocity"), "q": ("m³/s", "valve flow"), "area": ("m²", "valve opening"),
+    "z": ("m", "rod centre position"), "z_dot": ("m/s", "rod centre velocity"),
+    "theta": ("rad", "rod tilt"), "theta_dot": ("rad/s", "rod tilt rate"),
+}
+METRICS: dict[str, tuple[str, str]] = {
+    "rmse_e": ("m", "RMS tracking error"), "max_abs_e": ("m", "largest |tracking error|"),
+    "mean_abs_e": ("m", "mean |tracking error|"), "std_abs_e": ("m", "standard deviation of |tracking error|"),
+    "iae": ("m·s", "integral of |e|"), "ise": ("m²·s", "integral of e²"),
+    "rms_u": ("V", "RMS controller output"), "max_abs_u": ("V", "largest |controller output|"),
+    "tv_u": ("V", "total variation of the controller output"),
+    "max_abs_x3_over_ps": ("-", "largest |load pressure| / supply pressure"),
+    "rms_vhat_err": ("m/s", "RMS velocity estimate error"), "rms_dhat_err": ("N", "RMS load force estimate error"),
+    "status": ("-", "run status (docs/status.md)"), "t_stop": ("s", "end time, or when the run stopped"),
+    "max_p1": ("Pa", "largest pump pressure"), "min_p1": ("Pa", "smallest pump pressure"),
+    "mean_p1": ("Pa", "mean pump pressure"), "final_p1": ("Pa", "pump pressure at t_end"),
+    "max_loop_residual": ("-", "largest relative residual of the algebraic loop"),
+    "max_newton_iterations": ("-", "most iterations of the loop solver"),
+    "max_p3": ("Pa", "largest chamber pressure"), "final_p3": ("Pa", "chamber pressure at t_end"),
+    "max_x": ("m", "largest piston position"), "final_x": ("m", "piston position at t_end"),
+    "max_abs_v": ("m/s", "largest piston speed"),
+    "max_z": ("m", "largest rod centre position"), "min_z": ("m", "smallest rod centre position"),
+    "final_z": ("m", "rod centre position at t_end"), "max_abs_theta": ("rad", "largest |rod tilt|"),
+    "final_theta": ("rad", "rod tilt at t_end"),
+}
+_PER_CYLINDER = re.compile(r"(.+)_([0-9]+)$")
+
+
+def quantity(name: str, family: str = "servo") -> tuple[str, str] | None:
+    """(unit, long name) of a signal, a metric or a scenario key; per-cylinder names (``x_2``,
+    ``max_p3_1``) name their cylinder. None for a name none of the tables knows."""
+    for table in (SIGNALS, METRICS):
+        if name in table:
+            return table[name]
+    m = _PER_CYLINDER.fullmatch(name)
+    if m and not name.startswith("plant.x0_"):
+        for table in (SIGNALS, METRICS):
+            if m.group(1) in table:
+                u, long = table[m.group(1)]
+                return u, f"{long}, cylinder {m.group(2)}"
+    for fam in (family, *(f for f in DOC if f != family)):
+        u = unit(name, fam)
+        if u is not None:
+            return u, DOC[fam][_doc_key(fam, name)][1]
+    return None

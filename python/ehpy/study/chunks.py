@@ -184,10 +184,32 @@ def _combine(spec: StudySpec, chunks: Path, paths: StudyPaths) -> Any:
         raise RuntimeError(f"{chunks}: chunks do not cover samples 0..{spec.n}")
     frames = [pd.read_parquet(chunks / _chunk_name(a, b, "parquet")) for a, b in done]
     df = pd.concat(frames, ignore_index=True)
-    atomic_write(paths.metrics, lambda tmp: df.to_parquet(tmp, index=False))
+    atomic_write(paths.metrics, lambda tmp: write_metrics(tmp, df))
     if spec.keep == "trajectories":
         _combine_traj(spec, chunks, done, paths.dir / "trajectories.npz", df)
     return df
+
+
+def write_metrics(path: str, df: Any) -> None:
+    """metrics.parquet with each column's unit and long name: in the field metadata (``unit``,
+    ``long_name``) and, for the whole table, as JSON under the schema metadata key ``ehpy``."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ..result import _table_attrs
+    attrs = _table_attrs([str(c) for c in df.columns])
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    fields = []
+    for f in table.schema:
+        if f.name in attrs["units"]:
+            f = f.with_metadata({b"unit": attrs["units"][f.name].encode(),
+                                 b"long_name": attrs["long_names"][f.name].encode()})
+        fields.append(f)
+    meta = {**(table.schema.metadata or {}), b"ehpy": json.dumps(attrs).encode()}
+    table = pa.Table.from_arrays(table.columns, schema=pa.schema(fields, metadata=meta))
+    pq.write_table(table, path)
 
 
 def _combine_traj(spec: StudySpec, chunks: Path, done: Sequence[tuple[int, int]], path: Path, df: Any) -> None:
