@@ -225,3 +225,127 @@ def test_study_metrics_parquet_carries_units(tmp_path):
     assert meta["units"]["max_abs_u"] == "V" and meta["long_names"]["plant.m"].startswith("moving mass")
     # the table itself is unchanged
     assert list(pq.read_table(st.out.metrics).to_pandas()["rmse_e"]) == list(st.metrics["rmse_e"])
+
+
+# ---------------------------------------------------------------------------------------------
+# output formats
+
+
+def test_simulate_writes_mat_for_matlab_and_plots_to_svg_and_pdf(tmp_path, capsys):
+    from scipy.io import loadmat
+    mat, svg, pdf = tmp_path / "run.mat", tmp_path / "run.svg", tmp_path / "run.pdf"
+    args = ["simulate", "paper", "--set", "sim.t_end=0.2", "--set", "sim.t_skip=0.1"]
+    assert cli.main([*args, "--out", str(mat), "--plot", str(svg)]) == 0
+    assert cli.main([*args, "--plot", str(pdf)]) == 0
+    r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**SHORT))
+    m = loadmat(mat)
+    np.testing.assert_array_equal(m["t"][:, 0], r.t)
+    assert m["x1"].shape == (len(r.t), 1)  # column vectors
+    for k in r.signals:
+        np.testing.assert_array_equal(m[k][:, 0], r[k])
+    assert float(m["metrics"]["rmse_e"][0, 0][0, 0]) == r.metrics["rmse_e"]
+    assert int(m["status"][0, 0]) == 0 and "[plant]" in str(m["scenario"][0])
+    assert b"<svg" in svg.read_bytes()[:2000]
+    assert pdf.read_bytes()[:5] == b"%PDF-"
+    capsys.readouterr()
+    assert cli.main([*args, "--plot", str(tmp_path / "run.gif")]) == 2
+    assert ".png or .svg or .pdf" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# figures: the figure objects are caught where they are saved
+
+
+@pytest.fixture(scope="module")
+def report_figures():
+    """The report's servo figures drawn from short runs of the reproduce set."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from ehpy.plots import paper
+    runs = {
+        "paper_dob": ("paper", {}), "paper_bs": ("paper", {"controller.kind": "backstepping"}),
+        "paper_pid": ("paper", {"controller.kind": "pid"}),
+        "paper_dob_measured_v": ("paper", {"controller.velocity": "measured"}),
+        "pump_dob12": ("pump-fed", {}), "pump_dob1": ("pump-fed", {"controller.l3": 0.0}),
+        "pump_bs": ("pump-fed", {"controller.kind": "backstepping"}),
+        "pump_dob12_measured_ps": ("pump-fed", {"controller.supply": "measured"}),
+    }
+    R = {k: ehpy.simulate(ehpy.Scenario.builtin(s).replace(**SHORT, **c)) for k, (s, c) in runs.items()}
+    figs = {}
+    mp = pytest.MonkeyPatch()
+    mp.setattr(paper, "fig5_hydcyl", lambda r, path: None)
+    mp.setattr(paper, "fig6_hydcyl4", lambda r, path: None)
+    mp.setattr(paper, "save", lambda fig, path: figs.__setitem__(os.path.basename(path), fig))
+    try:
+        paper.paper_figures(__import__("pathlib").Path("."), {**R, "hydcyl": None, "hydcyl4": None}, 0.5, 0.1)
+    finally:
+        mp.undo()
+    yield figs
+    import matplotlib.pyplot as plt
+    for f in figs.values():
+        plt.close(f)
+
+
+def _labels(ax):
+    leg = ax.get_legend()
+    return [] if leg is None else [t.get_text() for t in leg.get_texts()]
+
+
+def test_tracking_figure_log_panel_has_a_legend_and_pid_on_top(report_figures):
+    ax = report_figures["tracking.png"].axes
+    assert "PID" in [ln.get_label() for ln in ax[0].get_lines()]
+    assert "PID" in _labels(ax[0])
+    assert ax[2].get_yscale() == "log"
+    assert {"with DOB", "without DOB", "PID"} <= set(_labels(ax[2]))
+
+
+def test_lyapunov_legend_does_not_cover_the_data(report_figures):
+    fig = report_figures["lyapunov.png"]
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    leg = ax.get_legend().get_window_extent()
+    box = ax.get_window_extent()
+    assert not leg.overlaps(box), (leg, box)
+
+
+def test_pump_fed_figure_names_the_controller_of_every_panel(report_figures):
+    for ax in report_figures["pump_fed.png"].axes:
+        leg = ax.get_legend()
+        assert leg is not None
+        text = " ".join([leg.get_title().get_text(), *_labels(ax)])
+        assert "backstepping" in text, text
+
+
+def test_simulate_plot_has_a_readable_title_and_a_log_error_panel(monkeypatch, tmp_path):
+    from ehpy.plots import servo
+    got = []
+    monkeypatch.setattr(servo, "save", lambda fig, path: got.append(fig))
+    sc = ehpy.Scenario.builtin("paper").replace(**SHORT)
+    r = ehpy.simulate(sc)
+    sc.model_impl.plot(r, tmp_path / "x.png", title=sc.source)
+    fig = got[0]
+    title = fig._suptitle.get_text()
+    assert "builtin:" not in title and "paper" in title and "backstepping with DOB 1" in title, title
+    logs = [a for a in fig.axes if a.get_yscale() == "log"]
+    assert len(logs) == 1
+    # the steady error sets the scale, not the dips at the zero crossings
+    steady = np.median(np.abs(r["e"][r.t >= 0.1]))
+    assert logs[0].get_ylim()[0] == pytest.approx(1e-2 * steady)
+    assert any("metrics from t = 0.1 s" in t for t in _labels(logs[0]))
+
+
+def test_study_scatter_axes_carry_units(tmp_path, monkeypatch):
+    from ehpy.plots import study as sp
+    got = []
+    monkeypatch.setattr(sp, "_save", lambda fig, path: got.append(fig) or path)
+    d = {**STUDY, "vary": {"plant.beta_e": {"dist": "uniform", "rel": 0.2}, "controller.k1": {
+        "dist": "uniform", "low": 300.0, "high": 400.0}}, "output": {"envelope": 0, "plots": True}}
+    ehpy.montecarlo(d, out=tmp_path / "s", progress=False)
+    xl = [a.get_xlabel() for f in got for a in f.axes if a.get_visible()]
+    assert "plant.beta_e [Pa]" in xl and "controller.k1 [1/s]" in xl, xl
+    got.clear()
+    c = {"scenario": "hydcyl4", "n": 3, "set": {"sim.t_end": 0.01}, "output": {"envelope": 0},
+         "vary": {"cylinder[2].k": {"dist": "uniform", "rel": 0.1}}}
+    ehpy.montecarlo(c, out=tmp_path / "c", progress=False)
+    xl = [a.get_xlabel() for f in got for a in f.axes if a.get_visible()]
+    assert "cylinder[2].k [N/m]" in xl, xl

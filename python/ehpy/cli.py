@@ -29,7 +29,7 @@ def _scenario(arg: str, sets: list[str] | None = None):  # type: ignore[no-untyp
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .simulate import simulate
-    for opt, allowed in (("out", (".npz", ".csv")), ("plot", (".png",))):
+    for opt, allowed in (("out", (".npz", ".csv", ".mat")), ("plot", (".png", ".svg", ".pdf"))):
         p = getattr(args, opt)
         if p is not None and Path(p).suffix not in allowed:
             raise ScenarioError(f"--{opt}", f"--{opt}", p, "the file must end in " + " or ".join(allowed))
@@ -123,8 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="run one scenario and print its metrics")
     s.add_argument("scenario", help="a scenario file or a built-in name (ehpy scenarios)")
-    s.add_argument("--out", help="write the result (.npz or .csv)")
-    s.add_argument("--plot", help="draw the run (.png)")
+    s.add_argument("--out", help="write the result (.npz, .csv, or .mat for MATLAB)")
+    s.add_argument("--plot", help="draw the run (.png, .svg or .pdf)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key, e.g. --set plant.m=12")
     s.add_argument("--force", action="store_true",
                    help="run even when dt exceeds the method's stability limit (sim.force = true)")

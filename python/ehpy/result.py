@@ -82,7 +82,7 @@ class Result:
                 f"({self.status_text}), signals={list(self.signals)})")
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Writes .npz (all signals, metrics, status, scenario) or .csv (signals as columns)."""
+        """Writes .npz or .mat (all signals, metrics, status, scenario) or .csv (signals as columns)."""
         p = Path(path)
         if p.suffix == ".npz":
             def write(tmp: str) -> None:
@@ -106,8 +106,14 @@ class Result:
             def write(tmp: str) -> None:
                 np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
             atomic_write(p, write)
+        elif p.suffix == ".mat":
+            from scipy.io import savemat
+            mat: dict[str, Any] = {"t": self.t, **self.signals, "metrics": dict(self.metrics),
+                                   "status": np.int64(self.status), "scenario": self.scenario_text}
+            # column vectors, as MATLAB users index them (r.t(k), r.x1(k))
+            atomic_write(p, lambda tmp: savemat(tmp, mat, oned_as="column", do_compression=True))
         else:
-            raise ValueError(f"{path}: unknown result format {p.suffix!r}; use .npz or .csv")
+            raise ValueError(f"{path}: unknown result format {p.suffix!r}; use .npz, .csv or .mat")
 
     def to_xarray(self) -> Any:
         """An xarray.Dataset over time (and cylinder for circuits); needs xarray installed.

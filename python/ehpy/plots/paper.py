@@ -37,9 +37,10 @@ def paper_figures(out: Path, R: Mapping[str, Result], bound: float, t_skip: floa
         ax[0].plot(a.t, a["yd"] * 1e3, "k--", lw=1, label="reference $y_d$")
         ax[0].plot(a.t, a["x1"] * 1e3, lw=1.2, label="with DOB")
         ax[0].plot(b.t, b["x1"] * 1e3, lw=1, alpha=0.8, label="without DOB")
+        ax[0].plot(p.t, p["x1"] * 1e3, lw=0.8, alpha=0.6, label="PID")
         ax[0].set_ylabel("position [mm]")
         ax[0].legend(loc="upper right")
-        ax[0].set_title("Position tracking, backstepping with vs without disturbance observer")
+        ax[0].set_title("Position tracking: backstepping with and without disturbance observer, and PID")
         ax[1].plot(a.t, a["e"] * 1e6, lw=1, label="with DOB")
         ax[1].plot(b.t, b["e"] * 1e6, lw=1, label="without DOB")
         ax[1].plot(p.t, p["e"] * 1e6, lw=0.8, alpha=0.6, label="PID")
@@ -49,8 +50,10 @@ def paper_figures(out: Path, R: Mapping[str, Result], bound: float, t_skip: floa
         for r, lab in ((a, "with DOB"), (b, "without DOB"), (p, "PID")):
             ax[2].semilogy(r.t, np.abs(r["e"]) + 1e-12, lw=0.8, label=lab)
         ax[2].set_ylabel("|error| [m] (log)")
-        ax[2].set_ylim(1e-9, 1e-2)
-        ax[2].axvline(t_skip, color="grey", ls=":", lw=1)
+        # head room above the data for the legend
+        ax[2].set_ylim(1e-9, 1)
+        ax[2].axvline(t_skip, color="grey", ls=":", lw=1, label=f"metrics from t = {t_skip:g} s")
+        ax[2].legend(loc="upper right", ncol=4, fontsize=8)
         ax[2].set_xlabel("time [s]")
         for x in ax:
             x.grid(alpha=0.3)
@@ -88,17 +91,18 @@ def paper_figures(out: Path, R: Mapping[str, Result], bound: float, t_skip: floa
         return fig
 
     def lyap() -> Any:
-        fig, ax = plt.subplots(figsize=(8, 4.5))
+        fig, ax = plt.subplots(figsize=(8, 5.2))
         m = R["paper_dob_measured_v"]
         ax.semilogy(a.t, a["V3"], lw=1, label="$V_3$, paper run (Levant velocity)")
         ax.semilogy(m.t, m["V3"], lw=1, label="$V_3$, measured velocity")
         ax.semilogy(m.t, m["V2"], lw=1, label=r"$V_2=V_1+\frac{1}{2}z_2^2+\frac{1}{2}\tilde d^2$, measured velocity")
-        ax.axhline(bound, color="r", ls="--", lw=1.2, label=f"§4 ultimate bound {bound:.3g}")
+        ax.axhline(bound, color="r", ls="--", lw=1.2, label=f"ultimate bound {bound:.3g}")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("Lyapunov function (true states and d)")
         ax.set_title("Lyapunov function against the theorem's ultimate bound")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="center right", fontsize=8)
+        # below the axes: inside, any place covers one of the curves
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize=8, frameon=False)
         return fig
 
     def pump() -> Any:
@@ -109,18 +113,22 @@ def paper_figures(out: Path, R: Mapping[str, Result], bound: float, t_skip: floa
         ax[0].plot(r0.t, r0["ps"] / 1e6, lw=1.2, label="supply p1")
         ax[0].plot(r0.t, r0["x3"] / 1e6, lw=1, label="load pressure x3")
         ax[0].set_ylabel("pressure [MPa]")
-        ax[0].legend(loc="lower right")
+        # every panel says which controller it shows
+        one = "backstepping, DOB 1 + DOB 2"
+        ax[0].legend(loc="center right", title=one, title_fontsize=8)
         ax[0].set_title("Servo fed by the pump: 10 ms flow interruption at 1.00 s")
         for key, lab in names:
             r = R[key]
             ax[1].plot(r.t, r["e"] * 1e6, lw=1, label=lab)
         ax[1].set_ylabel("error [µm]")
-        ax[1].set_ylim(-900, 900)
-        ax[1].legend(loc="upper left", fontsize=8)
-        ax[2].plot(r0.t, r0["d3_hat"] / 1e9, lw=1)
+        ax[1].set_ylim(-900, 1500)  # head room for the legend
+        ax[1].legend(loc="upper right", ncol=2, fontsize=8, title="backstepping with", title_fontsize=8)
+        ax[2].plot(r0.t, r0["d3_hat"] / 1e9, lw=1, label=one)
         ax[2].set_ylabel(r"DOB 2 $\hat D_3$ [GPa/s]")
-        ax[3].plot(r0.t, r0["qs"] * 6e4, lw=1)
+        ax[2].legend(loc="upper right", fontsize=8)
+        ax[3].plot(r0.t, r0["qs"] * 6e4, lw=1, label=one)
         ax[3].set_ylabel("servo draw Qs [L/min]")
+        ax[3].legend(loc="lower left", fontsize=8)
         ax[3].set_xlabel("time [s]")
         for x in ax:
             x.grid(alpha=0.3)

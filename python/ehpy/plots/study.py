@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..result import atomic_write
+from ..units import family_of, label
 
 DPI = 120
 
@@ -123,7 +124,7 @@ def plot_scatter(df: Any, spec: Any, path: Path, metric: str = "rmse_e") -> Path
         if dist.dist in ("loguniform", "lognormal"):
             ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel(dist.key)
+        ax.set_xlabel(label(dist.key, family_of(spec.scenario.model)))
         ax.set_ylabel(f"{metric} [mm]")
         ax.grid(True, which="both", alpha=0.3)
     for ax in axes[d:]:
@@ -218,7 +219,7 @@ def plot_scatter_circuit(df: Any, spec: Any, path: Path) -> Path:
             if dist.dist in ("loguniform", "lognormal"):
                 ax.set_xscale("log")
                 ax.xaxis.set_minor_formatter(NullFormatter())  # minor labels collide within a decade
-            ax.set_xlabel(dist.key)
+            ax.set_xlabel(label(dist.key, family_of(spec.scenario.model)))
             ax.set_ylabel(f"{m} [{unit}]")
             ax.grid(True, alpha=0.3)
         for ax in block[d:]:
