@@ -349,3 +349,25 @@ def test_study_scatter_axes_carry_units(tmp_path, monkeypatch):
     ehpy.montecarlo(c, out=tmp_path / "c", progress=False)
     xl = [a.get_xlabel() for f in got for a in f.axes if a.get_visible()]
     assert "cylinder[2].k [N/m]" in xl, xl
+
+
+# ---------------------------------------------------------------------------------------------
+# a missing optional dependency
+
+
+def test_a_missing_dependency_keeps_the_subcommand_and_says_what_to_install(monkeypatch, capsys):
+    real = cli._load
+
+    def load(mod):
+        if mod == "study.tuning":
+            raise ModuleNotFoundError("No module named 'cma'", name="cma")
+        return real(mod)
+    monkeypatch.setattr(cli, "_load", load)
+    assert cli.main(["tune", "tune", "--out", "x"]) == 1
+    err = capsys.readouterr().err
+    assert "invalid choice" not in err and "ehpy tune needs the Python package 'cma'" in err
+    assert "pip install cma" in err
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    assert "tune" in capsys.readouterr().out
+    assert cli.main(["scenarios"]) == 0  # the rest still works

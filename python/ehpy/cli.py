@@ -145,14 +145,38 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.set_defaults(func=cmd_stability)
 
-    for mod, fn in (("study", "add_montecarlo_parser"), ("reproduce", "add_reproduce_parser"),
-                    ("study.tuning", "add_parser")):
+    for mod, fn, name, what in SUBCOMMANDS:
         try:
-            module = __import__(f"ehpy.{mod}", fromlist=[fn])
-        except ImportError:
+            module = _load(mod)
+        except ImportError as e:
+            # the subcommand stays, and says what to install (never argparse's "invalid choice")
+            missing = (e.name or "").split(".")[0] or str(e)
+            s = sub.add_parser(name, help=f"{what} (needs {missing}: pip install {_PIP.get(missing, missing)})")
+            s.add_argument("args", nargs=argparse.REMAINDER)
+            s.set_defaults(func=_unavailable(name, missing))
             continue
         getattr(module, fn)(sub)
     return p
+
+
+# subcommands whose module needs more than the core: (module, parser function, name, help)
+SUBCOMMANDS = (("study", "add_montecarlo_parser", "montecarlo", "run a Monte-Carlo study"),
+               ("reproduce", "add_reproduce_parser", "reproduce", "the paper's figures and a report"),
+               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"))
+_PIP = {"SALib": "SALib", "yaml": "pyyaml", "sklearn": "scikit-learn"}
+
+
+def _load(mod: str):  # type: ignore[no-untyped-def]
+    import importlib
+    return importlib.import_module(f"ehpy.{mod}")
+
+
+def _unavailable(name: str, missing: str):  # type: ignore[no-untyped-def]
+    def run(args: argparse.Namespace) -> int:
+        print(f"ehpy: error: ehpy {name} needs the Python package {missing!r}, which is not installed: "
+              f"pip install {_PIP.get(missing, missing)}", file=sys.stderr)
+        return EXIT_FAILED
+    return run
 
 
 def _version() -> str:
