@@ -77,13 +77,96 @@ def montecarlo(study: Any, out: Any = None, client: Any = None, progress: bool =
     return run_study(study, out=out, client=client, progress=progress, **kwargs)
 
 
-def sensitivity(study: Any, *args: Any, **kwargs: Any) -> Any:
-    """Global sensitivity indices of a study (``[sensitivity]``) as a DataFrame; see ``ehpy.study.sensitivity.sensitivity``."""
+def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bool = True,
+                threads: int | None = None, resume: bool = False, chunk_size: int | None = None,
+                **table: Any) -> Any:
+    """Global sensitivity indices of a study's metrics to its varied keys (docs/robustness.md).
+
+    Parameters
+    ----------
+    study : ehpy.study.Study, str, path or dict
+        A finished study with a ``[sensitivity]`` table (its indices come from its metric
+        table), or anything :func:`montecarlo` takes: the study then runs first.
+    out : str or path, optional
+        Where the study runs (default ``ehpy-results/montecarlo-NAME``).
+    client : distributed.Client or str, optional
+        A Dask client or scheduler address for the runs.
+    progress : bool, default True
+        Show a progress bar.
+    threads : int, optional
+        Threads per process (default: all cores).
+    resume : bool, default False
+        Complete an interrupted study in ``out``.
+    chunk_size : int, optional
+        Samples per chunk.
+    **table
+        ``[sensitivity]`` keys to set or change (``method=``, ``metrics=``, …).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per controller, metric and key: ``S1``, ``S1_conf``, ``ST``, ``ST_conf`` (Sobol)
+        or ``mu_star``, ``mu_star_conf``, ``sigma`` (Morris); ``runs`` and ``failed``.
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid study or ``[sensitivity]`` table.
+
+    See Also
+    --------
+    montecarlo : The study it runs.
+
+    Examples
+    --------
+    >>> table = ehpy.sensitivity("sensitivity", out="gsa")  # doctest: +SKIP
+    >>> table.sort_values("ST", ascending=False).head()  # doctest: +SKIP
+    """
     from .study.sensitivity import sensitivity as run
-    return run(study, *args, **kwargs)
+    return run(study, out, client=client, progress=progress, threads=threads, resume=resume,
+               chunk_size=chunk_size, **table)
 
 
-def tune(study: Any, *args: Any, **kwargs: Any) -> Any:
-    """Robust gain tuning of a study's ``[tune]`` keys (CMA-ES); see ``ehpy.study.tuning.tune``."""
+def tune(study: Any, out: Any = None, *, resume: bool = False, threads: int | None = None,
+         progress: bool = True, plots: bool = True) -> Any:
+    """Tune a study's ``[tune]`` gains by CMA-ES over its uncertainty sample (docs/robustness.md).
+
+    Parameters
+    ----------
+    study : str, path or dict
+        A study file with a ``[tune]`` table, a built-in study name (``"tune"``) or the study
+        as a dict.
+    out : str or path, optional
+        The output directory: ``tune.json`` (every evaluation, so a tuning can resume),
+        ``convergence.png`` and ``ecdf.png`` (default ``ehpy-results/tune-NAME``).
+    resume : bool, default False
+        Continue a tuning saved in ``out``.
+    threads : int, optional
+        Threads (default: all cores).
+    progress : bool, default True
+        Show a progress bar.
+    plots : bool, default True
+        Draw the figures.
+
+    Returns
+    -------
+    ehpy.study.tuning.TuneResult
+        ``best`` (key to value), ``objective``, ``history``, ``validation`` (the tuned and the
+        scenario's gains on fresh samples), ``baseline``, ``out`` and ``plots``.
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid study or ``[tune]`` table, or an ``out`` holding another tuning.
+
+    See Also
+    --------
+    montecarlo : Compare the tuned gains on a study.
+
+    Examples
+    --------
+    >>> res = ehpy.tune("tune", out="tuned")  # doctest: +SKIP
+    >>> res.best  # doctest: +SKIP
+    """
     from .study.tuning import tune as run
-    return run(study, *args, **kwargs)
+    return run(study, out, resume=resume, threads=threads, progress=progress, plots=plots)

@@ -43,10 +43,52 @@ def atomic_write(path: str | os.PathLike[str], write: Any, suffix: str = "") -> 
 
 
 class Result:
-    """One simulated run.
+    """One simulated run, as :func:`ehpy.simulate` returns it.
 
-    ``r.t`` is the saved time grid, ``r["x1"]`` a signal (for circuits, per-cylinder signals
-    are 2-D, samples × cylinders), ``r.metrics`` the metrics of docs/metrics.md, ``r.status`` 0 when ok.
+    ``r["x1"]`` is a signal on the saved grid (docs/metrics.md lists every signal with its
+    unit); a circuit's per-cylinder signals are 2-D, samples × cylinders.
+
+    Parameters
+    ----------
+    t : ndarray
+        The saved time grid.
+    signals : mapping of str to ndarray
+        Each signal by name.
+    metrics : mapping of str to float
+        Each metric by name.
+    status : int
+        The run's status code.
+    scenario_text : str
+        The scenario of the run, every key written out (TOML).
+    kind : str
+        The model: ``"servo"``, ``"pump-fed"`` or ``"circuit"``.
+    statuses : ehpy.status.StatusTable, optional
+        The status texts of the model (default: the servo's).
+
+    Attributes
+    ----------
+    t : ndarray
+        The saved time grid [s].
+    signals : dict of str to ndarray
+        Each signal by name.
+    metrics : dict of str to float
+        The metrics of docs/metrics.md.
+    status : int
+        0 when the run finished normally (docs/status.md).
+    scenario_text : str
+        The scenario, every key written out.
+    kind : str
+        The model.
+
+    See Also
+    --------
+    simulate : Returns a Result.
+
+    Examples
+    --------
+    >>> r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.2, "sim.t_skip": 0.1}))
+    >>> r["e"].shape == r.t.shape, "x1" in r
+    (True, True)
     """
 
     def __init__(self, t: np.ndarray, signals: Mapping[str, np.ndarray], metrics: Mapping[str, float],
@@ -75,6 +117,7 @@ class Result:
 
     @property
     def status_text(self) -> str:
+        """The meaning of :attr:`status` for the run's model (docs/status.md), e.g. ``"ok"``."""
         return self.statuses.text(self.status)
 
     def __repr__(self) -> str:
@@ -82,7 +125,33 @@ class Result:
                 f"({self.status_text}), signals={list(self.signals)})")
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Writes .npz or .mat (all signals, metrics, status, scenario) or .csv (signals as columns)."""
+        """Write the run to a file, by its suffix.
+
+        ``.npz`` and ``.mat`` (MATLAB, column vectors) hold every signal, the metrics
+        (``metric_<name>`` in .npz, a ``metrics`` struct in .mat), ``status`` and the scenario
+        text; ``.csv`` holds the signals as columns (a per-cylinder signal ``x`` as ``x_1``, …).
+        The file appears complete or not at all (written under a temporary name, then renamed).
+
+        Parameters
+        ----------
+        path : str or path
+            The file to write: ``.npz``, ``.csv`` or ``.mat``.
+
+        Raises
+        ------
+        ValueError
+            For any other suffix.
+
+        Examples
+        --------
+        >>> import pathlib, tempfile
+        >>> from scipy.io import loadmat
+        >>> r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0}))
+        >>> f = pathlib.Path(tempfile.mkdtemp()) / "run.mat"
+        >>> r.save(f)
+        >>> loadmat(f)["x1"].shape
+        (1001, 1)
+        """
         p = Path(path)
         if p.suffix == ".npz":
             def write(tmp: str) -> None:
@@ -116,10 +185,27 @@ class Result:
             raise ValueError(f"{path}: unknown result format {p.suffix!r}; use .npz, .csv or .mat")
 
     def to_xarray(self) -> Any:
-        """An xarray.Dataset over time (and cylinder for circuits); needs xarray installed.
+        """The run as an xarray Dataset over time (and cylinder for a circuit).
 
-        Each variable carries ``units`` and ``long_name`` attributes; the Dataset carries the
-        metrics (``metric_<name>``), ``status`` and the scenario text."""
+        Returns
+        -------
+        xarray.Dataset
+            One variable per signal, each with ``units`` and ``long_name`` attributes; the
+            Dataset's attributes hold the metrics (``metric_<name>``), ``status`` and the
+            scenario text.
+
+        Raises
+        ------
+        ImportError
+            When xarray is not installed (``pip install xarray``).
+
+        Examples
+        --------
+        >>> r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0}))
+        >>> ds = r.to_xarray()
+        >>> ds["x3"].attrs["units"], ds.attrs["status"]
+        ('Pa', 0)
+        """
         xr = _need("xarray", "Result.to_xarray")
         data = {}
         for k, v in self.signals.items():
@@ -137,11 +223,22 @@ class Result:
         return ds
 
     def to_pandas(self) -> Any:
-        """The signals as a pandas DataFrame indexed by time (a per-cylinder signal ``x`` as the
-        columns ``x_1``, ``x_2``, …).
+        """The signals as a pandas DataFrame indexed by time.
 
-        ``df.attrs`` holds ``units`` and ``long_names`` (column -> text), ``metrics``, ``status``
-        and ``scenario``."""
+        Returns
+        -------
+        pandas.DataFrame
+            One column per signal (a per-cylinder signal ``x`` as ``x_1``, ``x_2``, …), indexed
+            by ``t``; ``df.attrs`` holds ``units`` and ``long_names`` (column to text),
+            ``metrics``, ``status`` and ``scenario``.
+
+        Examples
+        --------
+        >>> r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0}))
+        >>> df = r.to_pandas()
+        >>> df.index.name, df.attrs["units"]["x1"], df.attrs["long_names"]["x1"]
+        ('t', 'm', 'piston position')
+        """
         pd = _need("pandas", "Result.to_pandas")
         cols: dict[str, np.ndarray] = {}
         for k, v in self.signals.items():
@@ -156,8 +253,54 @@ class Result:
 
 
 class BatchResult:
-    """Results of a batch: ``metrics`` (a numpy structured array, one row per run, with the
-    overridden keys and every metric), ``trajectories`` (signal name → (N, T) array) when kept."""
+    """The runs of a batch, as :func:`ehpy.simulate_batch` returns them.
+
+    ``b["rmse_e"]`` is a metric (or an overridden key) over the runs, ``b["e"]`` a kept
+    trajectory (N, T).
+
+    Parameters
+    ----------
+    overrides : mapping of str to ndarray
+        The overridden keys and their N values.
+    metrics : ndarray
+        (N, M): the metrics of each run, in the order of ``metric_names``.
+    t : ndarray or None
+        The saved time grid, when trajectories were kept.
+    traj : ndarray or None
+        (N, S, T): the kept signals, in the order of ``signal_names``.
+    invalid : sequence of (int, str)
+        The runs whose values were invalid, with the reason.
+    metric_names : sequence of str
+        The metric names.
+    signal_names : sequence of str
+        The signal names.
+
+    Attributes
+    ----------
+    metrics : numpy structured array
+        One row per run: the overridden keys, then every metric.
+    metric_names : tuple of str
+        The metric names.
+    t : ndarray or None
+        The saved time grid [s], when trajectories were kept.
+    trajectories : dict of str to ndarray
+        Signal name to (N, T) (a circuit's per-cylinder signals (N, T, cylinders)); empty when
+        only metrics were kept.
+    invalid : dict of int to str
+        Run index to the reason its values were refused (status 3).
+
+    See Also
+    --------
+    simulate_batch : Returns a BatchResult.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0})
+    >>> b = ehpy.simulate_batch(sc, {"controller.k1": np.array([300.0, 400.0])}, keep="trajectories")
+    >>> b["controller.k1"].tolist(), b["e"].shape
+    ([300.0, 400.0], (2, 1001))
+    """
 
     def __init__(self, overrides: Mapping[str, np.ndarray], metrics: np.ndarray, t: np.ndarray | None,
                  traj: np.ndarray | None, invalid: Sequence[Any], metric_names: Sequence[str], signal_names: Sequence[str]):
@@ -180,21 +323,55 @@ class BatchResult:
 
     @property
     def status(self) -> np.ndarray:
+        """The status code of each run (docs/status.md), an integer array of length N."""
         return self.metrics["status"]
 
     def to_pandas(self) -> Any:
-        """The metric table as a pandas DataFrame, one row per run: the overridden keys, then
-        every metric. ``df.attrs`` holds ``units`` and ``long_names`` (column -> text)."""
+        """The metric table as a pandas DataFrame.
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per run: the overridden keys, then every metric; ``df.attrs`` holds
+            ``units`` and ``long_names`` (column to text).
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0})
+        >>> df = ehpy.simulate_batch(sc, {"plant.m": np.array([8.0, 12.0])}).to_pandas()
+        >>> list(df.columns[:2]), df.attrs["units"]["plant.m"]
+        (['plant.m', 'rmse_e'], 'kg')
+        """
         pd = _need("pandas", "BatchResult.to_pandas")
         df = pd.DataFrame(self.metrics)
         df.attrs.update(_table_attrs(list(df.columns)))
         return df
 
     def to_xarray(self) -> Any:
-        """The batch as an xarray.Dataset over ``run`` (and ``t``, and ``cylinder`` for a
-        circuit's per-cylinder signals): the overridden keys and the metrics per run, and the
-        kept trajectories. Each variable carries ``units`` and ``long_name`` attributes, and
-        ``invalid`` runs their reasons in the Dataset's attributes. Needs xarray."""
+        """The batch as an xarray Dataset.
+
+        Returns
+        -------
+        xarray.Dataset
+            Over ``run`` (and ``t``, and ``cylinder`` for a circuit's per-cylinder signals):
+            the overridden keys and the metrics per run, and the kept trajectories. Each
+            variable carries ``units`` and ``long_name`` attributes; the attribute ``invalid``
+            lists the refused runs with their reasons.
+
+        Raises
+        ------
+        ImportError
+            When xarray is not installed (``pip install xarray``).
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0})
+        >>> ds = ehpy.simulate_batch(sc, {"plant.m": np.array([8.0, 12.0])}, keep="trajectories").to_xarray()
+        >>> ds["e"].dims, ds["e"].attrs["units"], ds["plant.m"].attrs["units"]
+        (('run', 't'), 'm', 'kg')
+        """
         xr = _need("xarray", "BatchResult.to_xarray")
         n = len(self.metrics)
         data: dict[str, Any] = {name: ("run", self.metrics[name]) for name in self.metrics.dtype.names}

@@ -40,8 +40,45 @@ def builtin_text(name: str) -> str:
 
 
 class Scenario:
-    """A validated scenario: ``Scenario.load(path)``, ``Scenario.builtin("paper")``,
-    ``sc.replace(**{"plant.m": 12.0})``; ``sc.resolved`` holds every key with its value."""
+    """A validated scenario: a model, its parameters, the controller, references and the run.
+
+    Every key is optional and the defaults reproduce the paper (docs/keys.md lists each key with
+    its unit, default and bounds); an unknown key or a value out of range is refused at once.
+    Treat a Scenario as immutable: :meth:`replace` returns a changed copy.
+
+    Parameters
+    ----------
+    raw : mapping
+        The parsed scenario: tables of keys, as a TOML file holds them.
+    source : str, default "<scenario>"
+        Where the scenario came from, for error messages.
+
+    Attributes
+    ----------
+    source : str
+        The file, ``builtin:NAME`` or the given source.
+    model : str
+        ``"servo"``, ``"pump-fed"`` or ``"circuit"``.
+    raw : dict
+        The keys as given.
+    resolved : dict
+        Every key with its value, defaults filled in.
+
+    Raises
+    ------
+    ScenarioError
+        For an unknown key (with the closest known key as a suggestion) or a value out of range.
+
+    See Also
+    --------
+    simulate : Run a scenario.
+
+    Examples
+    --------
+    >>> sc = ehpy.Scenario({"plant": {"m": 12.0}, "sim": {"t_end": 0.5}})
+    >>> sc.model, sc.get("plant.m"), sc.get("controller.model.m")
+    ('servo', 12.0, 12.0)
+    """
 
     def __init__(self, raw: Mapping[str, Any], source: str = "<scenario>"):
         self.source = source
@@ -53,6 +90,31 @@ class Scenario:
 
     @classmethod
     def loads(cls, text: str, source: str = "<string>") -> Scenario:
+        """Parse a scenario from TOML text.
+
+        Parameters
+        ----------
+        text : str
+            The scenario in TOML.
+        source : str, default "<string>"
+            Where the text came from, for error messages.
+
+        Returns
+        -------
+        Scenario
+            The validated scenario.
+
+        Raises
+        ------
+        ScenarioError
+            For a TOML syntax error, an unknown key or a value out of range.
+
+        Examples
+        --------
+        >>> sc = ehpy.Scenario.loads('[controller]\\nkind = "pid"\\n')
+        >>> sc.get("controller.kind")
+        'pid'
+        """
         try:
             raw = _toml.loads(text)
         except _toml.TOMLDecodeError as e:
@@ -61,6 +123,31 @@ class Scenario:
 
     @classmethod
     def load(cls, path: str | Path) -> Scenario:
+        """Read a scenario file.
+
+        Parameters
+        ----------
+        path : str or path
+            A TOML scenario file (``ehpy scenarios show NAME --all`` writes one with every key).
+
+        Returns
+        -------
+        Scenario
+            The validated scenario; its ``source`` is the path.
+
+        Raises
+        ------
+        ScenarioError
+            When the file does not exist or cannot be read, or for any error :meth:`loads` refuses.
+
+        Examples
+        --------
+        >>> import pathlib, tempfile
+        >>> f = pathlib.Path(tempfile.mkdtemp()) / "mine.toml"
+        >>> _ = f.write_text("[plant]\\nm = 20.0\\n")
+        >>> ehpy.Scenario.load(f).get("plant.m")
+        20.0
+        """
         p = Path(path)
         if not p.is_file():
             raise ScenarioError(str(path), "", "", "no such file" if not p.exists() else "not a file")
@@ -72,6 +159,28 @@ class Scenario:
 
     @classmethod
     def builtin(cls, name: str) -> Scenario:
+        """A built-in scenario by name (``ehpy scenarios`` lists them).
+
+        Parameters
+        ----------
+        name : str
+            ``"paper"``, ``"pump-fed"``, ``"hydcyl"``, ``"hydcyl4"`` or ``"hydrod"``.
+
+        Returns
+        -------
+        Scenario
+            The scenario; its ``source`` is ``builtin:NAME``.
+
+        Raises
+        ------
+        ScenarioError
+            For a name that is not a built-in scenario.
+
+        Examples
+        --------
+        >>> ehpy.Scenario.builtin("hydcyl4").model
+        'circuit'
+        """
         return cls.loads(builtin_text(name), f"builtin:{name}")
 
     @classmethod
@@ -87,10 +196,41 @@ class Scenario:
         return cls.builtin(arg)
 
     def replace(self, **changes: Any) -> Scenario:
-        """A copy with dotted keys changed, e.g. ``replace(**{"plant.m": 12.0})``.
+        """A copy with dotted keys changed.
 
-        Takes the keys a batch takes: for a circuit also ``cylinder[i].k`` (i from 1) and
-        ``pump.q_scale`` (a factor on the flow table), for the servo ``plant.x0_1`` … ``x0_3``."""
+        The rule of every change (the same for ``--set``, a study's ``[set]`` and ``[vary]`` and
+        batch overrides): ``plant.X`` changes the true plant while the controller keeps its
+        nominal model; ``controller.model.X`` changes the controller's model only;
+        ``plant+model.X`` changes both (docs/keys.md).
+
+        Parameters
+        ----------
+        **changes
+            Dotted keys and their new values, e.g. ``**{"plant.m": 12.0}``. Besides the keys of
+            docs/keys.md it takes the keys a batch takes: for the servo ``plant.x0_1`` …
+            ``plant.x0_3`` and ``plant+model.X``; for a circuit ``cylinder[i].k`` (i from 1) and
+            ``pump.q_scale`` (a factor on the flow table).
+
+        Returns
+        -------
+        Scenario
+            The changed copy; this scenario is left as it is.
+
+        Raises
+        ------
+        ScenarioError
+            For an unknown key (with a suggestion) or a value out of range.
+
+        Examples
+        --------
+        >>> sc = ehpy.Scenario.builtin("paper")
+        >>> heavy = sc.replace(**{"plant.m": 30.0})
+        >>> heavy.get("plant.m"), heavy.get("controller.model.m")
+        (30.0, 10.0)
+        >>> both = sc.replace(**{"plant+model.m": 30.0})
+        >>> both.get("plant.m"), both.get("controller.model.m")
+        (30.0, 30.0)
+        """
         raw = copy.deepcopy(self.raw)
         self.model_impl.pin(raw, self.resolved)
         return Scenario(self.edited(raw, changes), self.source)
@@ -104,6 +244,28 @@ class Scenario:
         return raw
 
     def get(self, key: str) -> Any:
+        """The value of a dotted key, default filled in.
+
+        Parameters
+        ----------
+        key : str
+            A dotted key such as ``"plant.beta_e"`` or ``"controller.model.m"``.
+
+        Returns
+        -------
+        object
+            A number, text, list or table, as the scenario holds it.
+
+        Raises
+        ------
+        KeyError
+            For a key the scenario does not have.
+
+        Examples
+        --------
+        >>> ehpy.Scenario.builtin("paper").get("controller.k1")
+        350.0
+        """
         d: Any = self.resolved
         for p in key.split("."):
             if not isinstance(d, dict) or p not in d:
@@ -112,6 +274,19 @@ class Scenario:
         return d
 
     def to_toml(self) -> str:
+        """The scenario as TOML text, every key written out.
+
+        Returns
+        -------
+        str
+            TOML that :meth:`loads` reads back to the same scenario.
+
+        Examples
+        --------
+        >>> sc = ehpy.Scenario.builtin("paper")
+        >>> ehpy.Scenario.loads(sc.to_toml()).resolved == sc.resolved
+        True
+        """
         cached = self.__dict__.get("_toml")
         if cached is None:
             cached = self.__dict__["_toml"] = dumps_toml(self.resolved)

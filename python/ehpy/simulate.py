@@ -26,13 +26,48 @@ def _as_scenario(sc: Scenario | str | os.PathLike) -> Scenario:
 
 
 def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = None) -> Result:
-    """Runs one scenario (a Scenario, a file path or a built-in name) and returns its Result.
+    """Run one scenario.
 
-    Before the run the step-size guidance (:mod:`ehpy.guidance`) estimates the scenario's fastest
-    modes: a dt (or control period) beyond the chosen method's stability limit is refused with a
-    :class:`ScenarioError` that names the limit and suggests ``method = "implicit"`` or a dt,
-    unless ``force`` (default: the scenario's ``sim.force``); a stable but inaccurate step warns
-    (:class:`ehpy.guidance.StepSizeWarning`).
+    Before the run the step-size guidance (docs/numerics.md) estimates the scenario's fastest
+    modes: a dt (or control period) beyond the chosen method's stability limit is refused, and
+    a stable but inaccurate step warns.
+
+    Parameters
+    ----------
+    scenario : Scenario, str or path
+        A Scenario, a scenario file, or the name of a built-in scenario.
+    force : bool, optional
+        Run even when dt is beyond the method's stability limit (default: the scenario's
+        ``sim.force``).
+
+    Returns
+    -------
+    Result
+        The saved signals, the metrics (docs/metrics.md) and the status (docs/status.md).
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid scenario, or a step beyond the stability limit (the message names the
+        limit and suggests ``method = "implicit"`` or a smaller dt) unless ``force``.
+
+    Warns
+    -----
+    ehpy.guidance.StepSizeWarning
+        When the step is stable but inaccurate.
+
+    See Also
+    --------
+    simulate_batch : Many variants of a scenario at once.
+
+    Examples
+    --------
+    >>> sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.2, "sim.t_skip": 0.1})
+    >>> r = ehpy.simulate(sc)
+    >>> r.status, r.status_text, len(r.t)
+    (0, 'ok', 2001)
+    >>> r.metrics["max_abs_e"] < 1e-5
+    True
     """
     sc = _as_scenario(scenario)
     guidance.enforce(sc, force, stacklevel=2)
@@ -42,30 +77,72 @@ def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = Non
 def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[str, Any], keep: str = "metrics",
                    threads: int | None = None, progress: bool | Callable[[int], None] = False,
                    first_index: int = 0) -> BatchResult:
-    """Runs N variants of a scenario in Rust on `threads` threads (default: all cores), GIL released.
+    """Run N variants of a scenario in the Rust core, in parallel, with the GIL released.
 
-    ``overrides`` maps numeric scenario keys (``"plant.beta_e"``, ``"controller.k1"``, …) to
-    N-long arrays; run i is the scenario with those keys set to their i-th values (the controller
-    keeps its nominal model unless ``controller.model.*`` keys are overridden). ``keep`` is
-    ``"metrics"`` (memory O(N)) or ``"trajectories"``.
+    Run i is the scenario with each overridden key set to its i-th value. The overrides follow
+    the rule of every change (docs/keys.md): ``plant.X`` moves the true plant while the
+    controller keeps its nominal model, ``controller.model.X`` the controller's model only,
+    ``plant+model.X`` both. Results are bit-identical for any thread count; run i's noise comes
+    from (``noise.seed``, ``first_index + i``), so a batch split into chunks, each with its own
+    ``first_index``, gives the numbers of one batch. No run is refused for its step size (a
+    study may cross a stability limit on purpose: such a run reports status 1 and ``t_stop``),
+    and a failing run never fails the batch: it has its own status, and a run whose values are
+    invalid (e.g. a negative ``cylinder[1].k``) status 3 with its reason in ``invalid``.
 
-    Circuit scenarios (``model = "circuit"``) take the keys of :func:`ehpy.models.circuit.batch_keys`:
-    ``pump.c2``, ``pump.q_scale`` (a factor on the pump flow table, batch-only), ``valve.cd`` /
-    ``rho`` / ``c1`` (for the cylinders that inherit them), ``cylinder[i].k`` / ``ac`` / ``v30`` /
-    ``beta`` / ``p3_0`` / ``cd`` / ``rho`` / ``c1`` (i from 1), ``rod.m`` / ``inertia`` / ``length`` /
-    ``g`` and ``sim.t_skip``; the metrics are the circuit's (:data:`ehpy.models.circuit.METRIC_DOC`) and the
-    kept trajectories ``q_pump`` and ``p1`` (N, T), ``p2``, ``p3``, ``x``, ``v``, ``q``, ``area``
-    (N, T, cylinders) and with a rod ``z``, ``z_dot``, ``theta``, ``theta_dot`` (N, T). A run whose values are invalid (e.g. a negative
-    ``cylinder[1].k``) has status 3 and its reason in ``invalid``; circuits have no noise, so
-    ``first_index`` does not matter there. Results are bit-identical for any thread
-    count; run i's noise comes from (noise.seed, first_index + i), so a batch split into chunks
-    (each with its own ``first_index``) gives the numbers of one batch. A failing run has its own
-    status.
+    Parameters
+    ----------
+    scenario : Scenario, str or path
+        The base scenario, a scenario file or the name of a built-in scenario.
+    overrides : mapping of str to array_like
+        Numeric scenario keys (``"plant.beta_e"``, ``"controller.k1"``, …) to N-long arrays.
+        The servo takes every numeric key of docs/keys.md, ``plant.x0_1`` … ``plant.x0_3`` and
+        ``plant+model.X``; a circuit takes ``pump.c2``, ``pump.q_scale`` (a factor on the pump
+        flow table), ``valve.cd`` / ``rho`` / ``c1``, ``cylinder[i].k`` / ``ac`` / ``v30`` /
+        ``beta`` / ``p3_0`` / ``cd`` / ``rho`` / ``c1`` (i from 1), ``rod.m`` / ``inertia`` /
+        ``length`` / ``g`` and ``sim.t_skip``.
+    keep : {"metrics", "trajectories"}, default "metrics"
+        Keep the metrics only (memory O(N)) or the saved signals of every run too.
+    threads : int, optional
+        Threads to run on (default: all cores).
+    progress : bool or callable, default False
+        Show a progress bar, or call ``progress(runs_done)`` as runs finish.
+    first_index : int, default 0
+        The global index of run 0, for the noise of a chunk of a larger batch.
 
-    No run is refused for its step size (a study may cross a stability limit on purpose: such a
-    run reports status 1 and ``t_stop``); when the base scenario itself is beyond its method's
-    limit (see :mod:`ehpy.guidance`) a :class:`ehpy.guidance.StepSizeWarning` says so, unless
-    ``sim.force`` is set.
+    Returns
+    -------
+    BatchResult
+        The metric table (the overridden keys and every metric, one row per run), the kept
+        trajectories and the reasons of invalid runs.
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid base scenario, or a key that cannot be overridden (with a suggestion).
+    ValueError
+        For arrays that are not 1-D or not all of one length, or an unknown ``keep``.
+
+    Warns
+    -----
+    ehpy.guidance.StepSizeWarning
+        When the base scenario itself is beyond its method's stability limit, unless
+        ``sim.force`` is set.
+
+    See Also
+    --------
+    simulate : One run.
+    montecarlo : A whole study from a file: sampling, chunks, resume, summary and plots.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.2, "sim.t_skip": 0.1})
+    >>> b = ehpy.simulate_batch(sc, {"plant.beta_e": np.array([1.2e9, 1.8e9, 2.4e9])})
+    >>> len(b), b.status.tolist()
+    (3, [0, 0, 0])
+    >>> df = b.to_pandas()
+    >>> df.attrs["units"]["plant.beta_e"], df.attrs["units"]["rmse_e"]
+    ('Pa', 'm')
     """
     sc = _as_scenario(scenario)
     if not sc.get("sim.force"):
