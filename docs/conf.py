@@ -47,7 +47,11 @@ autodoc_typehints = "none"
 autodoc_member_order = "bysource"
 autosummary_generate = False
 numpydoc_show_class_members = False
-numpydoc_validation_checks: set[str] = set()
+# the public API's docstrings are checked at every build (docs/api.md lists them): "all" but the
+# extended summary, See Also and the order of sections
+numpydoc_validation_checks = {"all", "ES01", "SA01", "GL07"}
+# objects of the page that are not numpydoc-checked API (none today)
+numpydoc_validation_exclude: set[str] = set()
 
 html_theme = "furo"
 html_title = f"ehpy {release}"

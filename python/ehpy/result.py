@@ -117,7 +117,14 @@ class Result:
 
     @property
     def status_text(self) -> str:
-        """The meaning of :attr:`status` for the run's model (docs/status.md), e.g. ``"ok"``."""
+        """The meaning of :attr:`status` for the run's model (docs/status.md).
+
+        Examples
+        --------
+        >>> r = ehpy.simulate(ehpy.Scenario.builtin("hydcyl").replace(**{"sim.t_end": 0.01}))
+        >>> r.status, r.status_text
+        (0, 'ok')
+        """
         return self.statuses.text(self.status)
 
     def __repr__(self) -> str:
@@ -323,7 +330,16 @@ class BatchResult:
 
     @property
     def status(self) -> np.ndarray:
-        """The status code of each run (docs/status.md), an integer array of length N."""
+        """The status code of each run (docs/status.md), an integer array of length N.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> sc = ehpy.Scenario.builtin("hydcyl4").replace(**{"sim.t_end": 0.01})
+        >>> b = ehpy.simulate_batch(sc, {"cylinder[1].k": np.array([5e4, -1.0])})
+        >>> b.status.tolist(), b.invalid[1]
+        ([0, 3], 'cylinder[1].k = -1: must be a finite number > 0')
+        """
         return self.metrics["status"]
 
     def to_pandas(self) -> Any:

@@ -96,8 +96,8 @@ class Scenario:
         ----------
         text : str
             The scenario in TOML.
-        source : str, default "<string>"
-            Where the text came from, for error messages.
+        source : str, optional
+            Where the text came from, for error messages (default ``<string>``).
 
         Returns
         -------
@@ -185,8 +185,30 @@ class Scenario:
 
     @classmethod
     def from_arg(cls, arg: str) -> Scenario:
-        """A file path, or a built-in name when no such file exists (an argument with a suffix
-        or a directory part is always a path: a missing ``mine.tml`` is "no such file")."""
+        """A scenario from a command-line argument: a file, or a built-in name.
+
+        Parameters
+        ----------
+        arg : str
+            A path, or the name of a built-in scenario when no such file exists. An argument
+            with a suffix or a directory part is always a path: a missing ``mine.tml`` is "no
+            such file", never "no such built-in".
+
+        Returns
+        -------
+        Scenario
+            The scenario.
+
+        Raises
+        ------
+        ScenarioError
+            When neither a file nor a built-in scenario has that name.
+
+        Examples
+        --------
+        >>> ehpy.Scenario.from_arg("paper").source
+        'builtin:paper'
+        """
         p = Path(arg)
         if p.exists() or p.suffix or len(p.parts) > 1:
             return cls.load(arg)
