@@ -14,8 +14,8 @@ A study file (TOML)::
     controllers = ["backstepping-dob", "backstepping"]   # default: the scenario's controller.kind
     chunk_size = 64             # samples per chunk (written to disk, resumable); default 128
 
-    [set]                       # fixed changes to the scenario, as if its file were edited
-    "sim.t_end" = 1.0           # (the controller's model follows [set] changes to the plant)
+    [set]                       # fixed changes; "plant.m" keeps the controller's model nominal,
+    "sim.t_end" = 1.0           # "controller.model.m" moves the model, "plant+model.m" both (docs/keys.md)
 
     [vary]                      # numeric scenario keys, each mapped from the unit cube by its inverse CDF
     "plant.beta_e" = { dist = "uniform", rel = 0.3 }              # nominal ± 30 % (nominal after [set])
