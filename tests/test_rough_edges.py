@@ -83,12 +83,12 @@ def test_did_you_mean_on_an_unknown_key_in_every_path(tmp_path):
     assert "did you mean" not in _err(lambda: base.replace(**{"plant.zzzzzz": 1.0}))
 
 
-def test_a_missing_file_path_is_file_not_found(tmp_path, capsys):
+def test_a_missing_file_path_is_file_not_found(tmp_path, capsys, monkeypatch):
     missing = tmp_path / "mine.tml"
     assert cli.main(["simulate", str(missing)]) == 2
     err = capsys.readouterr().err
     assert "no such file" in err and "built-in" not in err, err
-    os.chdir(tmp_path)
+    monkeypatch.chdir(tmp_path)
     assert cli.main(["simulate", "mine.tml"]) == 2
     err = capsys.readouterr().err
     assert "mine.tml: no such file" in err and "built-in" not in err, err
