@@ -371,3 +371,26 @@ def test_a_missing_dependency_keeps_the_subcommand_and_says_what_to_install(monk
         cli.main(["--help"])
     assert "tune" in capsys.readouterr().out
     assert cli.main(["scenarios"]) == 0  # the rest still works
+
+
+# ---------------------------------------------------------------------------------------------
+# package metadata
+
+
+def test_package_metadata_is_complete_and_honest():
+    from pathlib import Path
+
+    from ehpy import _toml
+    root = Path(__file__).resolve().parents[1]
+    project = _toml.loads((root / "pyproject.toml").read_text())["project"]
+    assert project["authors"] and all(a.get("name") for a in project["authors"])
+    licence = (root / "LICENSE").read_text()
+    assert licence.startswith("MIT License") and project["license"] == {"text": "MIT"}
+    classifiers = project["classifiers"]
+    assert "License :: OSI Approved :: MIT License" in classifiers
+    assert any(c.startswith("Development Status ::") for c in classifiers)
+    assert any(c.startswith("Topic :: Scientific/Engineering") for c in classifiers)
+    # a URL is listed only where one exists: no placeholders
+    for name, url in project.get("urls", {}).items():
+        assert url.startswith("https://") and not any(w in url for w in ("example", "TODO", "XXX", "your")), name
+    assert project["requires-python"] == ">=3.9"
