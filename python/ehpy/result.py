@@ -390,7 +390,7 @@ class BatchResult:
         """
         xr = _need("xarray", "BatchResult.to_xarray")
         n = len(self.metrics)
-        data: dict[str, Any] = {name: ("run", self.metrics[name]) for name in self.metrics.dtype.names}
+        data: dict[str, Any] = {name: ("run", self.metrics[name]) for name in self.metrics.dtype.names or ()}
         coords: dict[str, Any] = {"run": np.arange(n)}
         if self.t is not None and self.trajectories:
             coords["t"] = self.t

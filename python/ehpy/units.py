@@ -123,14 +123,20 @@ S.update({
     "pump.q_scale": ("-", "factor on the pump flow table (pump-fed)"),
     "pump.flow": ("s, m³/s", "pump flow table {t = [...], q = [...]} (pump-fed)"),
 })
-for k, (unit, meaning) in _PLANT.items():
-    S[f"plant.{k}"] = (unit, f"{meaning} (true plant)")
-    S[f"controller.model.{k}"] = (unit, (f"{meaning}, as the controller and observers assume it "
-                                        f"(default: plant.{k})"))
-for section, u, what in (("disturbance", "N", "load force d(t)"),
-                         ("flow_disturbance", "m³/s", "lumped flow disturbance qd(t)")):
-    for k, (unit, meaning) in _SIGNAL.items():
-        S[f"{section}.{k}"] = (unit.format(u=u), f"{what}: {meaning}")
+
+
+def _fill_servo() -> None:
+    for k, (u, meaning) in _PLANT.items():
+        S[f"plant.{k}"] = (u, f"{meaning} (true plant)")
+        S[f"controller.model.{k}"] = (u, (f"{meaning}, as the controller and observers assume it "
+                                         f"(default: plant.{k})"))
+    for section, su, what in (("disturbance", "N", "load force d(t)"),
+                              ("flow_disturbance", "m³/s", "lumped flow disturbance qd(t)")):
+        for k, (u, meaning) in _SIGNAL.items():
+            S[f"{section}.{k}"] = (u.format(u=su), f"{what}: {meaning}")
+
+
+_fill_servo()
 
 C = DOC["circuit"]
 C.update({
@@ -320,7 +326,7 @@ def quantity(name: str, family: str = "servo") -> tuple[str, str] | None:
                 u, long = table[m.group(1)]
                 return u, f"{long}, cylinder {m.group(2)}"
     for fam in (family, *(f for f in DOC if f != family)):
-        u = unit(name, fam)
-        if u is not None:
-            return u, DOC[fam][_doc_key(fam, name)][1]
+        found = unit(name, fam)
+        if found is not None:
+            return found, DOC[fam][_doc_key(fam, name)][1]
     return None

@@ -30,7 +30,8 @@ class Study:
     ``summary`` (the text of summary.md), ``out`` (paths written), ``spec`` (the validated study)."""
 
     def __init__(self, spec: StudySpec, metrics: Any, summary: str, out: StudyPaths, runs: int, elapsed: float):
-        self.spec, self.metrics, self.summary, self.out = spec, metrics, summary, out
+        self.spec, self.metrics, self.summary = spec, metrics, summary
+        self.out: StudyPaths | Any = out  # None when nothing was written (run_in_memory)
         self.runs_this_call, self.elapsed = runs, elapsed
 
     _traj: dict[str, np.ndarray] | None = None  # held in memory when nothing was written
