@@ -394,3 +394,13 @@ def test_package_metadata_is_complete_and_honest():
     for name, url in project.get("urls", {}).items():
         assert url.startswith("https://") and not any(w in url for w in ("example", "TODO", "XXX", "your")), name
     assert project["requires-python"] == ">=3.9"
+
+
+def test_a_study_without_finite_metrics_draws_its_figures_without_warnings(tmp_path):
+    import warnings
+    d = {"scenario": "paper", "n": 3, "set": {"sim.t_end": 0.1}, "output": {"envelope": 2},
+         "vary": {"plant.m": {"dist": "uniform", "low": 8.0, "high": 12.0}}}  # t_skip 0.5 > t_end: NaN metrics
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        st = ehpy.montecarlo(d, out=tmp_path / "s", progress=False)
+    assert len(st.out.plots) == 3

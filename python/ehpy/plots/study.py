@@ -102,9 +102,18 @@ def plot_ecdf(df: Any, spec: Any, path: Path) -> Path:
         ax.set_xlabel(f"{m} [mm]")
         ax.set_ylabel("fraction of runs")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="lower right", fontsize=8)
+        _legend_or_note(ax, loc="lower right", fontsize=8)
     fig.suptitle(f"{spec.name}: ECDF over {spec.n} samples (failed runs never reach 1)", fontsize=10)
     return _save(fig, path)
+
+
+def _legend_or_note(ax: Any, **kw: Any) -> None:
+    """A legend, or a note on an empty panel (no run with a finite metric), never a warning."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+    else:
+        ax.text(0.5, 0.5, "no successful run with a finite value", transform=ax.transAxes, ha="center",
+                va="center", fontsize=9, color="0.4")
 
 
 def plot_scatter(df: Any, spec: Any, path: Path, metric: str = "rmse_e") -> Path:
@@ -129,7 +138,7 @@ def plot_scatter(df: Any, spec: Any, path: Path, metric: str = "rmse_e") -> Path
         ax.grid(True, which="both", alpha=0.3)
     for ax in axes[d:]:
         ax.set_visible(False)
-    axes[0].legend(loc="best", fontsize=8, markerscale=2)
+    _legend_or_note(axes[0], loc="best", fontsize=8, markerscale=2)
     fig.suptitle(f"{spec.name}: {metric} against the sampled parameters", fontsize=10)
     return _save(fig, path)
 
@@ -195,7 +204,7 @@ def plot_ecdf_circuit(df: Any, spec: Any, path: Path) -> Path:
         ax.set_xlabel(f"{m} [{unit}]")
         ax.set_ylabel("fraction of runs")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="lower right", fontsize=8)
+        _legend_or_note(ax, loc="lower right", fontsize=8)
     fig.suptitle(f"{spec.name}: ECDF over {spec.n} samples (failed runs never reach 1)", fontsize=10)
     return _save(fig, path)
 
