@@ -1,4 +1,4 @@
-"""The ehpy command line (SPEC §8.4). Exit codes: 0 ok, 2 bad input, 130 interrupted, 1 else."""
+"""The ehpy command line (docs/cli.md). Exit codes: 0 ok, 2 bad input, 130 interrupted, 1 else."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def _scenario(arg: str, sets: list[str] | None = None):  # type: ignore[no-untyp
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .simulate import simulate
-    for opt, allowed in (("out", (".npz", ".csv")), ("plot", (".png",))):
+    for opt, allowed in (("out", (".npz", ".csv", ".mat")), ("plot", (".png", ".svg", ".pdf"))):
         p = getattr(args, opt)
         if p is not None and Path(p).suffix not in allowed:
             raise ScenarioError(f"--{opt}", f"--{opt}", p, "the file must end in " + " or ".join(allowed))
@@ -53,12 +53,43 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     if args.action == "show":
         if not args.name:
             raise ScenarioError("scenarios show", "NAME", None, "give a built-in name: " + ", ".join(builtin_names()))
-        sys.stdout.write(builtin_text(args.name))
+        sys.stdout.write(_every_key(args.name) if args.all else builtin_text(args.name))
         return 0
     for name in builtin_names():
         first = next((ln[1:].strip() for ln in builtin_text(name).splitlines() if ln.startswith("#")), "")
         print(f"{name:10s} {first}")
     return 0
+
+
+def _every_key(arg: str) -> str:
+    """A scenario with every key written out, each with its unit and meaning as a comment."""
+    from ._toml import dumps
+    from .scenario import Scenario
+    from .units import DOC, family_of
+    sc = Scenario.from_arg(arg)
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in sc.resolved.items()}
+    foot = []
+    ctl = data.get("controller")
+    if isinstance(ctl, dict) and "model" in ctl:
+        ctl = data["controller"] = dict(ctl)
+        model = ctl.pop("model")
+        differ = {k: v for k, v in model.items() if v != sc.resolved["plant"][k]}
+        if differ:
+            ctl["model"] = differ
+        foot = ["# [controller.model]: the plant the controller and observers assume; every key not set there",
+                "# is the [plant] value (docs/keys.md: plant.m moves the true plant, controller.model.m the",
+                "# controller's model, plant+model.m both)."]
+    doc = DOC[family_of(sc.model)]
+
+    def note(key: str) -> str | None:
+        entry = doc.get(key)
+        if entry is None:
+            return None
+        unit, meaning = entry
+        return meaning if unit == "-" else f"[{unit}] {meaning}"
+
+    head = [f"# {sc.source}: every key, with its unit and meaning (docs/keys.md has defaults and bounds)", ""]
+    return "\n".join(head) + dumps(data, comment=note) + ("\n" + "\n".join(foot) + "\n" if foot else "")
 
 
 def cmd_stability(args: argparse.Namespace) -> int:
@@ -92,8 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="run one scenario and print its metrics")
     s.add_argument("scenario", help="a scenario file or a built-in name (ehpy scenarios)")
-    s.add_argument("--out", help="write the result (.npz or .csv)")
-    s.add_argument("--plot", help="draw the run (.png)")
+    s.add_argument("--out", help="write the result (.npz, .csv, or .mat for MATLAB)")
+    s.add_argument("--plot", help="draw the run (.png, .svg or .pdf)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key, e.g. --set plant.m=12")
     s.add_argument("--force", action="store_true",
                    help="run even when dt exceeds the method's stability limit (sim.force = true)")
@@ -102,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scenarios", help="list the built-in scenarios, or show one as a file")
     s.add_argument("action", nargs="?", choices=["list", "show"], default="list")
     s.add_argument("name", nargs="?")
+    s.add_argument("--all", action="store_true",
+                   help="show: every key with its value, unit and meaning, not only the ones the file sets")
     s.set_defaults(func=cmd_scenarios)
 
     s = sub.add_parser("stability", help="the paper's stability condition, gamma and the ultimate bound, and the "
@@ -112,16 +145,40 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.set_defaults(func=cmd_stability)
 
-    for mod, fn in (("study", "add_montecarlo_parser"), ("reproduce", "add_reproduce_parser"),
-                    ("study.tuning", "add_parser")):
+    for mod, fn, name, what in SUBCOMMANDS:
         try:
-            module = __import__(f"ehpy.{mod}", fromlist=[fn])
-        except ImportError:
+            module = _load(mod)
+        except ImportError as e:
+            # the subcommand stays, and says what to install (never argparse's "invalid choice")
+            missing = (e.name or "").split(".")[0] or str(e)
+            s = sub.add_parser(name, help=f"{what} (needs {missing}: pip install {_PIP.get(missing, missing)})")
+            s.add_argument("args", nargs=argparse.REMAINDER)
+            s.set_defaults(func=_unavailable(name, missing))
             continue
         getattr(module, fn)(sub)
     for mod in ("linear", "frequency", "fit"):
         __import__(f"ehpy.{mod}", fromlist=["add_parsers"]).add_parsers(sub)
     return p
+
+
+# subcommands whose module needs more than the core: (module, parser function, name, help)
+SUBCOMMANDS = (("study", "add_montecarlo_parser", "montecarlo", "run a Monte-Carlo study"),
+               ("reproduce", "add_reproduce_parser", "reproduce", "the paper's figures and a report"),
+               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"))
+_PIP = {"SALib": "SALib", "yaml": "pyyaml", "sklearn": "scikit-learn"}
+
+
+def _load(mod: str):  # type: ignore[no-untyped-def]
+    import importlib
+    return importlib.import_module(f"ehpy.{mod}")
+
+
+def _unavailable(name: str, missing: str):  # type: ignore[no-untyped-def]
+    def run(args: argparse.Namespace) -> int:
+        print(f"ehpy: error: ehpy {name} needs the Python package {missing!r}, which is not installed: "
+              f"pip install {_PIP.get(missing, missing)}", file=sys.stderr)
+        return EXIT_FAILED
+    return run
 
 
 def _version() -> str:
