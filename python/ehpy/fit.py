@@ -1,6 +1,7 @@
-"""Plant parameters from logged data: replay the logged u open loop, least squares on y (and
-x3) with a finite-difference Jacobian that is one batch of P + 1 runs per iteration. See
-``docs/linear.md``.
+"""Plant parameters from logged data.
+
+Replay the logged u open loop, least squares on y (and x3) with a finite-difference Jacobian that
+is one batch of P + 1 runs per iteration. See ``docs/linear.md``.
 """
 
 from __future__ import annotations
@@ -178,8 +179,10 @@ def _check_keys(sc: Scenario, keys: Sequence[str]) -> dict[str, float]:
 
 def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | str | os.PathLike[str],
         keys: Sequence[str], *, threads: int | None = None, max_nfev: int = 100) -> FitResult:
-    """Estimates plant parameters from logged t, u, y (and x3, or pa and pb) by replaying u open
-    loop and least squares.
+    """Estimate plant parameters from logged data.
+
+    The data are t, u, y (and x3, or pa and pb); the logged u is replayed open loop and the
+    parameters found by least squares.
 
     The scenario's controller becomes ``kind = "none"`` with the logged u as its table, the run
     starts at the first sample from the scenario's ``plant.x0`` (set it to the rig's initial

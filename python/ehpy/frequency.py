@@ -126,8 +126,9 @@ def _positive(name: str, values: Sequence[float]) -> np.ndarray:
 def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[float] | None = None,
                        amplitudes: Sequence[float] | None = None, *, periods: int = 3,
                        t_settle: float | None = None, threads: int | None = None) -> FrequencyResponse:
-    """Measures the nonlinear closed loop's response of y to a sine reference, one run per
-    frequency and amplitude in one batch, beside the linearised loop's.
+    """Measure the nonlinear closed loop's response of y to a sine reference.
+
+    One run per frequency and amplitude, all in one batch, beside the linearised loop's response.
 
     The reference becomes ``sine`` (offset kept, phase 0) and the time-varying parts of the
     disturbances are switched off (their offsets stay: they set the operating point). Each run
@@ -155,6 +156,8 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
     Returns
     -------
     FrequencyResponse
+        The measured gain and phase per frequency and amplitude, with the linearised loop's
+        at the same frequencies.
 
     Examples
     --------

@@ -318,8 +318,9 @@ def to_statespace(m: Matrices, name: str) -> Any:
 
 
 def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: float = 0.0) -> Any:
-    """The servo linearised around its own trajectory at time ``at``, as a python-control
-    ``StateSpace`` with named inputs, outputs and states.
+    """Linearise the servo around its own trajectory at time ``at``.
+
+    The result is a python-control ``StateSpace`` with named inputs, outputs and states.
 
     Parameters
     ----------
