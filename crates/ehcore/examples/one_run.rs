@@ -1,6 +1,7 @@
 //! Times one `paper` run (metrics only), best of several: `cargo run --release --example one_run`
 //! (`-- REPS`; `-- REPS N` times a batch of N runs on one thread instead, per run-step).
-//! Also a small, stable target for callgrind (`-- 1` runs once).
+//! Also a small, stable target for callgrind (`-- 1` runs once). A third argument picks a
+//! structure other than the paper's: `pid`, `pump`, `lag`, `implicit`, `sampled` or `dob2`.
 
 use ehcore::batch::{run_batch, Overrides};
 use ehcore::config::ServoConfig;
@@ -17,6 +18,18 @@ fn main() {
         .and_then(|a| a.parse().ok())
         .unwrap_or(1);
     let mut cfg = ServoConfig::paper();
+    let variant = std::env::args().nth(3).unwrap_or_default();
+    let set = match variant.as_str() {
+        "" | "paper" => Ok(()),
+        "pid" => cfg.set_str("controller.kind", "pid"),
+        "pump" => cfg.set_str("model", "pump-fed"),
+        "lag" => cfg.set("plant.valve_tau", 2e-3),
+        "implicit" => cfg.set_str("sim.method", "implicit"),
+        "sampled" => cfg.set("sim.control_period", 10.0 * cfg.sim.dt),
+        "dob2" => cfg.set("controller.l3", 100.0),
+        other => Err(format!("unknown variant {other}")),
+    };
+    set.expect("a known variant");
     cfg.sim.t_end = if n > 1 { 0.1 } else { 1.0 };
     cfg.sim.t_skip = 0.0;
     let steps = (cfg.sim.n_steps() * n) as f64;
