@@ -63,7 +63,7 @@ def servo_guidance(
     numbers: dict[str, float], texts: dict[str, str], tables: dict[str, tuple[list[float], list[float]]]
 ) -> dict[str, Any]: ...
 
-# --- circuit (SPEC §5): src/circuit.rs ---------------------------------------------------------
+# --- circuit (docs/model.md, the circuit): src/circuit.rs ---------------------------------------------------------
 CIRCUIT_SCALAR_SIGNALS: list[str]
 CIRCUIT_CYLINDER_SIGNALS: list[str]
 CIRCUIT_ROD_SIGNALS: list[str]
