@@ -4,6 +4,7 @@
 
 mod circuit;
 mod convert;
+mod law;
 mod linear;
 mod servo;
 mod threads;
@@ -40,5 +41,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     servo::register(m)?;
     circuit::register(m)?;
     linear::register(m)?;
+    law::register(m)?;
     Ok(())
 }

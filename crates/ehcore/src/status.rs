@@ -36,17 +36,20 @@ pub enum Status {
     Invalid,
     /// cancelled before it finished
     Cancelled,
+    /// a law outside the core (a Python controller) raised an error (stopped at `t_stop`)
+    LawError,
 }
 
 impl Status {
     /// Every status with the models it applies to, in code order.
-    pub const ALL: [(Status, &'static [ModelKind]); 6] = [
+    pub const ALL: [(Status, &'static [ModelKind]); 7] = [
         (Status::Ok, &[ModelKind::Servo, ModelKind::Circuit]),
         (Status::NonFinite, &[ModelKind::Servo, ModelKind::Circuit]),
         (Status::PressureRange, &[ModelKind::Servo]),
         (Status::ChamberVolume, &[ModelKind::Circuit]),
         (Status::Invalid, &[ModelKind::Servo, ModelKind::Circuit]),
         (Status::Cancelled, &[ModelKind::Servo, ModelKind::Circuit]),
+        (Status::LawError, &[ModelKind::Servo]),
     ];
 
     /// The numeric code stored in the `status` metric.
@@ -57,6 +60,7 @@ impl Status {
             Status::PressureRange | Status::ChamberVolume => 2,
             Status::Invalid => 3,
             Status::Cancelled => 4,
+            Status::LawError => 5,
         }
     }
 
@@ -69,6 +73,7 @@ impl Status {
             Status::ChamberVolume => "chamber_volume",
             Status::Invalid => "invalid",
             Status::Cancelled => "cancelled",
+            Status::LawError => "law_error",
         }
     }
 
@@ -81,6 +86,7 @@ impl Status {
             Status::ChamberVolume => "chamber volume reached zero",
             Status::Invalid => "invalid parameters",
             Status::Cancelled => "cancelled",
+            Status::LawError => "the controller raised an error",
         }
     }
 
@@ -96,7 +102,11 @@ impl Status {
     pub const fn failed(self) -> bool {
         matches!(
             self,
-            Status::NonFinite | Status::Invalid | Status::Cancelled | Status::ChamberVolume
+            Status::NonFinite
+                | Status::Invalid
+                | Status::Cancelled
+                | Status::ChamberVolume
+                | Status::LawError
         )
     }
 }
@@ -128,7 +138,7 @@ mod tests {
                     .count();
                 assert_eq!(n, 1, "{} code {code}", model.name());
             }
-            assert_eq!(Status::from_code(model, 5), None);
+            assert_eq!(Status::from_code(model, 6), None);
         }
         assert_eq!(
             Status::from_code(ModelKind::Servo, 2),
@@ -138,6 +148,6 @@ mod tests {
             Status::from_code(ModelKind::Circuit, 2),
             Some(Status::ChamberVolume)
         );
-        assert_eq!(table().len(), 10);
+        assert_eq!(table().len(), 11);
     }
 }

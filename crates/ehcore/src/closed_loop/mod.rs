@@ -7,9 +7,11 @@
 //! - [`exo`]: reference and disturbances at the stage times;
 //! - [`rhs`]: the law and the plant's derivatives;
 //! - [`run`]: stepping, probing, status, metrics and the record;
+//! - [`external`]: a law outside the core, stepped one control period per call;
 //! - [`variants`]: the structures compiled with constant flags, and the SIMD builds.
 
 pub mod exo;
+pub mod external;
 pub mod layout;
 pub mod rhs;
 pub mod run;

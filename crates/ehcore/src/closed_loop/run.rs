@@ -16,7 +16,7 @@ use crate::status::Status;
 
 /// Typical magnitudes the implicit stepper scales its Newton tolerance by (each state's scale
 /// is the larger of its typical value and |x(0)|; pressures use Ps, the spool kv).
-mod newton_scale {
+pub(crate) mod newton_scale {
     /// positions [m], velocities [m/s] and the differentiator and PID states
     pub const MOTION: f64 = 1e-2;
     /// floor of the force observer's state p = l0·m·v + d̂ [N]
@@ -29,14 +29,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The closed loop as an ODE in the states the implicit stepper integrates; the others (the
 /// Levant differentiator, or the sampled controller) stay frozen over the step.
-struct ImplicitLoop<'a, const L: usize> {
-    g: &'a Group<L>,
-    x: X<L>,
-    dx: X<L>,
-    idx: [usize; NX],
-    n: usize,
-    noise: V<L>,
-    held: Option<Ctl<L>>,
+pub(crate) struct ImplicitLoop<'a, const L: usize> {
+    pub(crate) g: &'a Group<L>,
+    pub(crate) x: X<L>,
+    pub(crate) dx: X<L>,
+    pub(crate) idx: [usize; NX],
+    pub(crate) n: usize,
+    pub(crate) noise: V<L>,
+    pub(crate) held: Option<Ctl<L>>,
 }
 
 impl<const L: usize> ImplicitLoop<'_, L> {
