@@ -25,7 +25,8 @@ def _as_scenario(sc: Scenario | str | os.PathLike) -> Scenario:
     return sc if isinstance(sc, Scenario) else Scenario.from_arg(os.fspath(sc))
 
 
-def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = None) -> Result:
+def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = None,
+             controller: Callable[..., Any] | None = None) -> Result:
     """Run one scenario.
 
     Before the run the step-size guidance (docs/numerics.md) estimates the scenario's fastest
@@ -39,6 +40,10 @@ def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = Non
     force : bool, optional
         Run even when dt is beyond the method's stability limit (default: the scenario's
         ``sim.force``).
+    controller : callable, optional
+        A law written in Python (docs/laws.md), called once per ``sim.control_period`` as
+        ``law(t, meas, ref, state)`` with floats; it returns u or a dict ``{"u": u, ...}`` of
+        extra signals (kept in ``Result.law_signals``). Default: the scenario's own controller.
 
     Returns
     -------
@@ -49,7 +54,11 @@ def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = Non
     ------
     ScenarioError
         For an invalid scenario, or a step beyond the stability limit (the message names the
-        limit and suggests ``method = "implicit"`` or a smaller dt) unless ``force``.
+        limit and suggests ``method = "implicit"`` or a smaller dt) unless ``force``; with
+        ``controller``, a control period of 0.
+    ehpy.law.LawError
+        When ``controller`` raises (the message names the law and the time) or returns no
+        number.
 
     Warns
     -----
@@ -70,13 +79,19 @@ def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = Non
     True
     """
     sc = _as_scenario(scenario)
+    if controller is not None:
+        # the guidance analyses the scenario's own law; a Python law is the user's to judge
+        from .law import run_law
+        out = run_law(sc, controller, {}, 1, True, 1, batch=False)
+        assert isinstance(out, Result)
+        return out
     guidance.enforce(sc, force, stacklevel=2)
     return sc.model_impl.run(sc)
 
 
 def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[str, Any], keep: str = "metrics",
                    threads: int | None = None, progress: bool | Callable[[int], None] = False,
-                   first_index: int = 0) -> BatchResult:
+                   first_index: int = 0, controller: Callable[..., Any] | None = None) -> BatchResult:
     """Run N variants of a scenario in the Rust core, in parallel, with the GIL released.
 
     Run i is the scenario with each overridden key set to its i-th value. The overrides follow
@@ -108,6 +123,10 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         Show a progress bar, or call ``progress(runs_done)`` as runs finish.
     first_index : int, default 0
         The global index of run 0, for the noise of a chunk of a larger batch.
+    controller : callable, optional
+        A law written in Python (docs/laws.md), called once per control period for all N runs
+        at once: ``meas`` and ``ref`` hold (N,) arrays, u is a number or an (N,) array. A law
+        that raises ends the batch's runs with status 5 and its message in ``invalid``.
 
     Returns
     -------
@@ -145,7 +164,7 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
     ('Pa', 'm')
     """
     sc = _as_scenario(scenario)
-    if not sc.get("sim.force"):
+    if not sc.get("sim.force") and controller is None:
         g = guidance.check(sc)
         if g.unstable:
             warnings.warn(f"{g.refusal()} (a batch runs anyway: each run reports its own status)",
@@ -181,6 +200,15 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
 
         def cb(d: int) -> None:
             bar.update(d - bar.n)
+    if controller is not None:
+        from .law import run_law
+        out = run_law(sc, controller, cols, n, want, threads, int(first_index))
+        assert isinstance(out, BatchResult)
+        if cb is not None:
+            cb(n)
+        if bar is not None:
+            bar.close()
+        return out
     try:
         return model.batch(sc, cols, n, want, threads, cb, int(first_index))
     finally:

@@ -12,10 +12,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["CANCELLED", "CIRCUIT", "INVALID", "NON_FINITE", "OK", "OUT_OF_RANGE", "SERVO", "Status",
+__all__ = ["CANCELLED", "CIRCUIT", "INVALID", "LAW_ERROR", "NON_FINITE", "OK", "OUT_OF_RANGE", "SERVO", "Status",
            "StatusTable"]
 
 OK, NON_FINITE, OUT_OF_RANGE, INVALID, CANCELLED = 0, 1, 2, 3, 4
+LAW_ERROR = 5  # a controller written in Python raised (servo only)
 
 
 @dataclass(frozen=True)
@@ -47,5 +48,6 @@ class StatusTable:
 _COMMON = (Status(OK, "ok", "ok"), Status(NON_FINITE, "non-finite", "non-finite state"),
            Status(INVALID, "invalid", "invalid parameters"), Status(CANCELLED, "cancelled", "cancelled"))
 
-SERVO = StatusTable(*_COMMON, Status(OUT_OF_RANGE, "pressure range", "pressure left the physical range"))
+SERVO = StatusTable(*_COMMON, Status(OUT_OF_RANGE, "pressure range", "pressure left the physical range"),
+                    Status(LAW_ERROR, "law error", "the controller raised an error"))
 CIRCUIT = StatusTable(*_COMMON, Status(OUT_OF_RANGE, "chamber volume 0", "a chamber volume reached 0"))

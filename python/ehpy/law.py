@@ -1,0 +1,226 @@
+"""Controllers written in Python (docs/laws.md): the law is called once per control period with
+``t, meas, ref, state`` and returns u, which the core holds while it integrates the plant to
+the next sample.
+
+The core's stepper (``_core.ServoStepper``) holds the runs and writes the measurements into
+arrays (or, for one run, floats in a dict) that this loop hands to the law unchanged every
+period, so a period costs one law call and one call into the core.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import hashlib
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ._core import ServoStepper
+from .errors import ScenarioError
+from .result import BatchResult, Result
+from .scenario import Scenario
+
+__all__ = ["LAW_ERROR", "LawError", "law_name", "load_law", "run_law"]
+
+#: status of a run whose law raised (docs/status.md)
+LAW_ERROR = 5
+
+
+class LawError(RuntimeError):
+    """A law written in Python raised, or returned something that is not a control input.
+
+    The message names the law and the time of the sample, e.g.
+    ``law 'SlidingMode' raised at t = 0.0123 s: ZeroDivisionError: float division by zero``.
+    The law's own exception is the ``__cause__``.
+    """
+
+
+def law_name(law: Any) -> str:
+    """A short name for messages: the function's or the class's qualified name."""
+    name = getattr(law, "ehpy_name", None)
+    if isinstance(name, str):
+        return name
+    q = getattr(law, "__qualname__", None)
+    return q if isinstance(q, str) else type(law).__qualname__
+
+
+def is_law_spec(text: str) -> bool:
+    """True for ``path/to/file.py:Name`` (a study's controller that names a Python law)."""
+    path, sep, attr = text.rpartition(":")
+    return bool(sep) and path.endswith(".py") and attr.isidentifier()
+
+
+def load_law(spec: str, base: str | os.PathLike[str] | None = None, source: str = "") -> Any:
+    """Loads ``path/to/laws.py:Name`` (path relative to ``base``): a class is instantiated with
+    no arguments, any other callable is returned as it is.
+
+    Raises
+    ------
+    ScenarioError
+        When the file cannot be read or imported, or has no callable ``Name``.
+    """
+    path_s, _, attr = spec.rpartition(":")
+    path = Path(path_s)
+    if not path.is_absolute() and base is not None:
+        path = Path(base) / path
+    if not path.is_file():
+        raise ScenarioError(source, "controllers", spec, f"no such file {os.fspath(path)!r}")
+    mod_name = "ehpy_law_" + hashlib.sha1(os.fspath(path.resolve()).encode()).hexdigest()[:12]
+    try:
+        ispec = importlib.util.spec_from_file_location(mod_name, path)
+        assert ispec is not None and ispec.loader is not None
+        mod = importlib.util.module_from_spec(ispec)
+        ispec.loader.exec_module(mod)
+    except Exception as e:  # the user's file: any error is bad input
+        raise ScenarioError(source, "controllers", spec, f"importing it failed: {type(e).__name__}: {e}") from e
+    obj = getattr(mod, attr, None)
+    if obj is None or not callable(obj):
+        raise ScenarioError(source, "controllers", spec, f"{os.fspath(path)} has no callable {attr!r}")
+    law = obj() if isinstance(obj, type) else obj
+    if not callable(law):
+        raise ScenarioError(source, "controllers", spec, f"{attr}() is not callable (a law needs __call__)")
+    try:
+        law.ehpy_name = attr
+    except (AttributeError, TypeError):
+        pass
+    return law
+
+
+def _check_u(u: Any, n: int, name: str, t: float) -> Any:
+    """The law's first u as the core takes it, or a LawError saying what is wrong."""
+    if isinstance(u, (bool, np.bool_)) or u is None:
+        raise LawError(f"law {name!r} returned {type(u).__name__} at t = {t:g} s: u must be a number"
+                       + (f" or a float array of shape ({n},)" if n > 1 else ""))
+    if isinstance(u, (int, float, np.integer, np.floating)):
+        return float(u)
+    try:
+        a = np.asarray(u, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise LawError(f"law {name!r} returned {type(u).__name__} at t = {t:g} s: u must be a number"
+                       f" or a float array of shape ({n},)") from e
+    if a.shape == ():
+        return float(a)
+    if a.shape != (n,):
+        raise LawError(f"law {name!r} returned u of shape {a.shape} at t = {t:g} s: expected a number"
+                       f" or shape ({n},)")
+    return np.ascontiguousarray(a)
+
+
+def _split(out: Any, name: str, t: float) -> tuple[Any, dict[str, Any] | None]:
+    if isinstance(out, Mapping):
+        if "u" not in out:
+            raise LawError(f"law {name!r} returned a mapping without 'u' at t = {t:g} s (keys: {', '.join(map(str, out))})")
+        return out["u"], {k: v for k, v in out.items() if k != "u"}
+    return out, None
+
+
+def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.ndarray], n: int, keep: bool,
+            threads: int | None = None, first_index: int = 0, batch: bool = True,
+            name: str | None = None) -> Result | BatchResult:
+    """Runs ``law`` on a servo scenario: one run (``batch`` False: a :class:`Result`, and the law
+    reads floats) or N (a :class:`BatchResult`; the law reads (N,) arrays).
+
+    A law that raises ends the run: one run raises :class:`LawError`; in a batch every run
+    still going gets status 5 and the message in ``invalid``.
+    """
+    from .models.servo import SERVO_METRICS, SERVO_SIGNALS, ServoModel, both_keys
+    from .models.base import columns
+
+    if not isinstance(sc.model_impl, ServoModel):
+        raise ScenarioError(sc.source, "model", sc.model, "a law written in Python drives a servo scenario"
+                            " (model = \"servo\" or \"pump-fed\")")
+    if not callable(law):
+        raise TypeError(f"controller must be callable (a function or an object with __call__), got {type(law).__name__}")
+    cp = float(sc.get("sim.control_period"))
+    if not cp > 0:
+        raise ScenarioError(sc.source, "sim.control_period", cp,
+                            "a law written in Python runs at the control period: set it > 0 (a multiple of sim.dt)")
+    name = name or law_name(law)
+    numbers, texts, tables = sc.core_args()
+    core: dict[str, np.ndarray] = {}
+    for k, v in overrides.items():
+        for ck in both_keys(k) or (k,):
+            core[ck] = v
+    values = columns(core, n) if core else np.zeros((n, 0))
+    scalar = not batch
+    md: dict[str, Any] | None = {} if scalar else None
+    rd: dict[str, Any] | None = {} if scalar else None
+    try:
+        st = ServoStepper(numbers, texts, tables, list(core), values, keep, threads, int(first_index), md, rd)
+    except ValueError as e:
+        raise ScenarioError(sc.source, "", "", str(e)) from None
+    if scalar:
+        meas, ref = md, rd
+    else:
+        m, r = st.meas, st.refs
+        meas = {k: m[i] for k, i in st.meas_rows}
+        ref = {k: r[i] for i, k in enumerate(st.ref_names)}
+    reset = getattr(law, "reset", None)
+    if callable(reset):
+        reset(n)
+    state: dict[str, Any] = {}
+    extra_t: list[float] = []
+    extras: dict[str, list[Any]] = {}
+    record = keep or scalar
+    failure: str | None = None
+    t: float | None = 0.0
+    first = True
+    advance = st.advance
+    while t is not None:
+        try:
+            out = law(t, meas, ref, state)
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:
+            failure = f"law {name!r} raised at t = {t:.9g} s: {type(e).__name__}: {e}"
+            if scalar:
+                raise LawError(failure) from e
+            break
+        if type(out) is dict or isinstance(out, Mapping):
+            u, more = _split(out, name, t)
+            if record and more:
+                for k, v in more.items():
+                    extras.setdefault(k, [math.nan] * len(extra_t)).append(v)
+            if record:
+                extra_t.append(t)
+                for k, col in extras.items():
+                    if len(col) < len(extra_t):
+                        col.append(math.nan)
+        else:
+            u = out
+        if first:
+            u = _check_u(u, n, name, t)
+            first = False
+        try:
+            t = advance(u)
+        except (TypeError, ValueError):
+            t = advance(_check_u(u, n, name, t))
+    if failure is not None:
+        st.stop(LAW_ERROR)
+    res = st.finish()
+    law_signals: dict[str, np.ndarray] = {}
+    if extra_t:
+        law_signals["t"] = np.asarray(extra_t)
+        for k, col in extras.items():
+            a = np.asarray([np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in col])  # (T, N)
+            law_signals[k] = a[:, 0] if scalar else a.T
+    if scalar:
+        traj = res["traj"][0]
+        signals = {s: traj[i] for i, s in enumerate(SERVO_SIGNALS)}
+        row = res["metrics"][0]
+        metrics = {s: float(row[i]) for i, s in enumerate(SERVO_METRICS)}
+        r1 = Result(res["t"], signals, metrics, int(metrics["status"]), sc.to_toml(), sc.model,
+                    sc.model_impl.statuses)
+        r1.law_signals = law_signals  # type: ignore[attr-defined]
+        return r1
+    invalid = list(res["invalid"])
+    if failure is not None:
+        status = res["metrics"][:, SERVO_METRICS.index("status")]
+        invalid += [(i, failure) for i in np.flatnonzero(status == LAW_ERROR)]
+    b = BatchResult(dict(overrides), res["metrics"], res["t"], res["traj"], invalid, SERVO_METRICS, SERVO_SIGNALS)
+    b.law_signals = law_signals  # type: ignore[attr-defined]
+    return b
