@@ -24,10 +24,12 @@ from .errors import ScenarioError
 from .result import BatchResult, Result
 from .scenario import Scenario
 
-__all__ = ["LAW_ERROR", "LawError", "law_name", "load_law", "run_law"]
+__all__ = ["LAW_ERROR", "LAW_MARKER", "is_law_spec", "LawError", "law_name", "load_law", "run_law"]
 
 #: status of a run whose law raised (docs/status.md)
 LAW_ERROR = 5
+#: first line of a study run's scenario text that names its Python law
+LAW_MARKER = "# ehpy-law: "
 
 
 class LawError(RuntimeError):

@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..law import LAW_MARKER, load_law
 from ..result import atomic_write
 from ..scenario import Scenario
 from ..simulate import simulate_batch
@@ -39,6 +40,10 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
     traj: dict[str, np.ndarray] = {}
     t = None
     for c, text in enumerate(scenarios):
+        law = None
+        if text.startswith(LAW_MARKER):
+            line, _, text = text.partition("\n")
+            law = load_law(line[len(LAW_MARKER):].rsplit(" ", 1)[0], None, "<study chunk>")
         sc = Scenario.loads(text, "<study chunk>")
         model = sc.model_impl
         if model.noisy:
@@ -50,7 +55,7 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
         if progress is not None:
             cb = functools.partial(_offset_progress, progress, c * m)
         b = simulate_batch(sc, over, keep="trajectories" if trajectories else "metrics", threads=threads,
-                           progress=cb, first_index=int(first))
+                           progress=cb, first_index=int(first), controller=law)
         for i, name in enumerate(names):
             metrics[c, :, i] = b.metrics[name]
         if trajectories:

@@ -20,6 +20,7 @@ from .._core import __version__
 from ..errors import ScenarioError
 from ..models import Model
 from ..models.base import available_bytes
+from ..law import is_law_spec
 from ..scenario import Scenario, builtin_names
 from ..schema import did_you_mean
 from .distributions import Dist, _int, _parse_dist
@@ -97,6 +98,7 @@ class StudySpec:
     plots: bool
     chunk_size: int | None
     scenarios: dict[str, Scenario] = field(default_factory=dict)
+    laws: dict[str, str] = field(default_factory=dict)   # controller -> law marker (see _law_marker)
     sensitivity: Any = None     # study.sensitivity.Design: its design replaces the sampler
     tune: Any = None            # the raw [tune] table, read by study.tuning
     _hash: str = ""
@@ -144,7 +146,8 @@ class StudySpec:
             sc = self.scenarios[c]
             if trajectories and self.stride > 1:
                 sc = sc.replace(**{"sim.save_every": int(sc.get("sim.save_every")) * self.stride})
-            out.append(sc.to_toml())
+            # a Python law travels with its scenario text (to a Dask worker too), as a first line
+            out.append((self.laws[c] + "\n" if c in self.laws else "") + sc.to_toml())
         return out
 
     def unit_samples(self) -> np.ndarray:
@@ -205,6 +208,21 @@ def load_study(study: str | os.PathLike | Mapping[str, Any] | StudySpec, source:
     return _parse_study(raw, source, base_dir, name)
 
 
+def _law_marker(source: str, base_dir: Path, c: str, sc: Scenario) -> str:
+    """Checks a Python law named by a study (it loads, the scenario has a control period) and
+    returns the line its runs carry: the file (absolute), the name and the file's hash, so that
+    a changed law never resumes an old study."""
+    from ..law import LAW_MARKER, load_law
+    path, _, attr = c.rpartition(":")
+    full = Path(path) if Path(path).is_absolute() else base_dir / path
+    if not sc.get("sim.control_period") > 0:
+        raise ScenarioError(source, "controllers", c, "a law written in Python runs at the control period: "
+                            "set sim.control_period > 0 in the scenario or in [set]")
+    load_law(os.fspath(full) + ":" + attr, None, source)
+    digest = hashlib.sha256(full.read_bytes()).hexdigest()[:16]
+    return f"{LAW_MARKER}{full.resolve()}:{attr} {digest}"
+
+
 def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str) -> StudySpec:
     for k in raw:
         if k not in TOP_KEYS:
@@ -252,9 +270,13 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
         ctl = [ctl]
     if not isinstance(ctl, list) or not ctl or not all(isinstance(c, str) for c in ctl):
         raise ScenarioError(source, "controllers", ctl, "must be a non-empty list of: " + ", ".join(CONTROLLERS))
+    laws: dict[str, str] = {}
     for c in (ctl if model.has_controller else []):
-        if c not in CONTROLLERS:
-            raise ScenarioError(source, "controllers", c, "must be one of " + ", ".join(f'"{x}"' for x in CONTROLLERS))
+        if is_law_spec(c):
+            laws[c] = _law_marker(source, base_dir, c, sc)
+        elif c not in CONTROLLERS:
+            raise ScenarioError(source, "controllers", c, "must be one of " + ", ".join(f'"{x}"' for x in CONTROLLERS)
+                                + ', or a law written in Python, "path/to/laws.py:Name"')
     if len(set(ctl)) != len(ctl):
         raise ScenarioError(source, "controllers", ctl, "must not repeat a controller")
     chunk = raw.get("chunk_size")
@@ -309,7 +331,8 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
                       controllers=list(ctl), vary=vary, fixed=fixed, keep=keep, stride=stride, signals=signals,
                       envelope=envelope, plots=plots, chunk_size=chunk)
     for c in ctl:
-        spec_.scenarios[c] = sc.replace(**{"controller.kind": c}) if model.has_controller else sc
+        spec_.scenarios[c] = sc.replace(**{"controller.kind": c}) if model.has_controller and c not in laws else sc
+    spec_.laws = laws
     spec_.tune = raw.get("tune")
     if "sensitivity" in raw:  # the method's design replaces the sampler (spec_.n becomes its rows)
         from . import sensitivity
