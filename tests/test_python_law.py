@@ -1,0 +1,307 @@
+"""Controllers written in Python (docs/laws.md): a law called once per control period while the
+core integrates the plant with u held.
+
+The laws under test (tests/laws/paper_laws.py) are written from the equations of docs/model.md,
+not from the core: the P law must equal the core's `pid` with ki = kd = 0, and the paper's law
+(with the core's DOB and Levant values read from meas) the core's sampled backstepping law."""
+
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import ehpy
+from ehpy import study as st
+from ehpy.errors import ScenarioError
+from ehpy.law import LAW_ERROR, LawError
+
+LAWS = Path(__file__).parent / "laws"
+sys.path.insert(0, str(LAWS))
+from paper_laws import P, Backstepping, Raises, SlidingMode  # noqa: E402
+
+TC = 1e-4  # a DSP's period, ten steps of dt = 1e-5
+
+
+def paper(**over):
+    return ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.3, "sim.t_skip": 0.1,
+                                                     "sim.control_period": TC, **over})
+
+
+def pid_p(**over):
+    # kp = 2000 keeps the sampled P loop stable at this period
+    return paper(**{"controller.kind": "pid", "controller.kp": 2000.0, "controller.ki": 0.0,
+                    "controller.kd": 0.0, "sim.force": True, **over})
+
+
+@pytest.mark.filterwarnings("ignore::ehpy.guidance.StepSizeWarning")
+def test_p_law_equals_the_builtin_pid_alone_and_in_a_batch():
+    sc = pid_p(**{"noise.position_std": 1e-6})
+    ref = ehpy.simulate(sc)
+    r = ehpy.simulate(sc, controller=P(2000.0))
+    assert r.status == ref.status == 0
+    for s in ("x1", "x2", "x3", "u", "e", "v_hat"):
+        np.testing.assert_array_equal(r[s], ref[s])
+    for k, v in ref.metrics.items():
+        assert r.metrics[k] == pytest.approx(v, rel=1e-14, abs=0), k
+    m = np.linspace(6.0, 14.0, 19)  # 16 runs in lanes and 3 alone
+    b0 = ehpy.simulate_batch(sc, {"plant.m": m}, keep="trajectories")
+    b1 = ehpy.simulate_batch(sc, {"plant.m": m}, keep="trajectories", controller=P(2000.0))
+    np.testing.assert_array_equal(b1["x1"], b0["x1"])
+    np.testing.assert_array_equal(b1["u"], b0["u"])
+    np.testing.assert_array_equal(b1.status, b0.status)
+    np.testing.assert_allclose(b1.metrics["rmse_e"], b0.metrics["rmse_e"], rtol=1e-14)
+
+
+def test_batch_rows_equal_single_runs():
+    sc = paper(**{"noise.position_std": 2e-6})
+    m = np.linspace(8.0, 12.0, 18)
+    b = ehpy.simulate_batch(sc, {"plant.m": m}, keep="trajectories", controller=Backstepping())
+    for i in (0, 5, 15, 16, 17):  # lanes of the wide group and the runs alone
+        one = ehpy.simulate_batch(sc, {"plant.m": m[i:i + 1]}, keep="trajectories", controller=Backstepping(),
+                                  first_index=i)
+        np.testing.assert_array_equal(b["x1"][i], one["x1"][0])
+        np.testing.assert_array_equal(b["u"][i], one["u"][0])
+    # without noise a batch row is the single run of that scenario
+    sc0 = paper()
+    b = ehpy.simulate_batch(sc0, {"plant.m": m}, keep="trajectories", controller=Backstepping())
+    for i in (3, 17):
+        r = ehpy.simulate(sc0.replace(**{"plant.m": float(m[i])}), controller=Backstepping())
+        np.testing.assert_array_equal(b["x1"][i], r["x1"])
+        assert b.metrics["max_abs_e"][i] == r.metrics["max_abs_e"]
+
+
+@pytest.mark.parametrize("over", [
+    {},
+    {"controller.l3": 200.0, "noise.position_std": 2e-6},
+    {"sim.method": "implicit", "plant.valve_tau": 1e-3},
+    {"sim.method": "euler", "sim.dt": 2e-6, "sim.save_every": 50},
+])
+def test_paper_law_in_python_equals_the_builtin_sampled_law(over):
+    sc = paper(**{"sim.t_end": 0.6, **over})
+    ref = ehpy.simulate(sc, force=True)
+    r = ehpy.simulate(sc, controller=Backstepping())
+    assert r.status == ref.status == 0
+    assert np.max(np.abs(r["x1"] - ref["x1"])) <= 1e-9
+    assert np.max(np.abs(r["d_hat"] - ref["d_hat"])) <= 1e-6 * np.max(np.abs(ref["d_hat"]))
+    assert r.metrics["rmse_e"] == pytest.approx(ref.metrics["rmse_e"], rel=1e-6)
+
+
+def test_sliding_mode_tracks_the_reference():
+    r = ehpy.simulate(paper(**{"sim.t_end": 1.0}), controller=SlidingMode())
+    assert r.status == 0
+    # a tenth of the reference amplitude (0.02 m) at worst after the transient
+    assert r.metrics["max_abs_e"] < 2e-3
+
+
+def test_reset_is_called_before_each_run_and_state_is_fresh():
+    seen = []
+
+    class Law:
+        def reset(self, n_runs):
+            seen.append(n_runs)
+
+        def __call__(self, t, meas, ref, state):
+            state["calls"] = state.get("calls", 0) + 1
+            assert state["calls"] == round(t / TC) + 1  # a new state per run
+            return 0.0
+
+    law = Law()
+    ehpy.simulate(paper(**{"sim.t_end": 0.01}), controller=law)
+    ehpy.simulate_batch(paper(**{"sim.t_end": 0.01}), {"plant.m": np.ones(5) * 10}, controller=law)
+    ehpy.simulate(paper(**{"sim.t_end": 0.01}), controller=law)
+    assert seen == [1, 5, 1]
+
+
+def test_meas_and_ref_are_what_the_scenario_offers():
+    got = {}
+
+    def law(t, meas, ref, state):
+        got.update(meas=dict(meas), ref=dict(ref))
+        return 0.0
+
+    ehpy.simulate(paper(**{"sim.t_end": 0.001}), controller=law)
+    assert set(got["meas"]) == {"y", "x3", "ps", "v_hat", "d_hat"}
+    assert set(got["ref"]) == {"yd", "yd_dot", "yd_ddot", "yd_dddot"}
+    assert got["meas"]["ps"] == 12e6
+    ehpy.simulate(paper(**{"sim.t_end": 0.001, "controller.kind": "pid", "controller.velocity": "measured",
+                           "plant.valve_tau": 1e-3}), controller=law)
+    assert set(got["meas"]) == {"y", "x3", "ps", "xv", "v"}
+    ehpy.simulate(paper(**{"sim.t_end": 0.001, "controller.l3": 100.0}), controller=law)
+    assert "d3_hat" in got["meas"]
+    # in a batch the fields are (N,) arrays; the sine reference at t = 0.001 s
+    shapes = {}
+
+    def vec(t, meas, ref, state):
+        shapes.update({k: np.shape(v) for k, v in meas.items()})
+        state["yd"] = ref["yd"].copy()
+        state["t"] = t
+        return np.zeros(3)
+
+    ehpy.simulate_batch(paper(**{"sim.t_end": 0.001}), {"plant.m": np.ones(3) * 10}, controller=vec)
+    assert set(shapes.values()) == {(3,)}
+
+
+def test_extra_signals_are_recorded():
+    law = Backstepping()
+
+    def rec(t, meas, ref, state):
+        state["record"] = True
+        return law(t, meas, ref, state)
+
+    r = ehpy.simulate(paper(**{"sim.t_end": 0.05}), controller=rec)
+    ls = r.law_signals
+    np.testing.assert_allclose(ls["t"], np.arange(len(ls["t"])) * TC, atol=1e-15)
+    assert len(ls["t"]) == 501  # samples at 0 .. t_end (u at t_end is recorded, as the built-in law records it)
+    # z1 = y − yd at the samples; the saved grid (every 1e-4 s) holds e = x1 − yd at the same times
+    np.testing.assert_allclose(ls["z1"], r["e"], atol=1e-15)
+
+
+# ---------------------------------------------------------------------------------------------
+# errors
+
+
+def test_needs_a_control_period():
+    with pytest.raises(ScenarioError, match="control_period"):
+        ehpy.simulate(paper(**{"sim.control_period": 0.0}), controller=P())
+    with pytest.raises(ScenarioError, match="control_period"):
+        ehpy.simulate_batch(paper(**{"sim.control_period": 0.0}), {"plant.m": np.ones(2)}, controller=P())
+
+
+def test_an_exception_names_the_law_and_the_time():
+    with pytest.raises(LawError, match=r"law 'Raises' raised at t = 0.0002 s: ZeroDivisionError: on purpose"):
+        ehpy.simulate(paper(), controller=Raises())
+    b = ehpy.simulate_batch(paper(), {"plant.m": np.ones(4) * 10}, controller=Raises())
+    assert b.status.tolist() == [LAW_ERROR] * 4
+    assert b.metrics["t_stop"].tolist() == pytest.approx([2e-4] * 4)
+    assert all("Raises" in b.invalid[i] and "0.0002" in b.invalid[i] for i in range(4))
+    assert np.isnan(b.metrics["rmse_e"]).all()
+
+
+@pytest.mark.parametrize("u, what", [
+    ("text", "str"),
+    (None, "NoneType"),
+    ([1.0, 2.0], r"shape \(2,\)"),
+    ({"v": 1.0}, "without 'u'"),
+])
+def test_a_wrong_u_is_refused_before_any_work(u, what):
+    calls = []
+
+    def law(t, meas, ref, state):
+        calls.append(t)
+        return u
+
+    with pytest.raises(LawError, match=what):
+        ehpy.simulate(paper(), controller=law)
+    assert calls == [0.0]
+
+
+def test_a_wrong_shape_in_a_batch_is_refused():
+    with pytest.raises(LawError, match=r"shape \(2,\).*\(3,\)"):
+        ehpy.simulate_batch(paper(), {"plant.m": np.ones(3) * 10}, controller=lambda t, m, r, s: np.zeros(2))
+
+
+def test_a_nan_u_is_status_1_for_that_run():
+    def law(t, meas, ref, state):
+        u = np.zeros(3)
+        if t >= 0.01:
+            u[1] = np.nan
+        return u
+
+    b = ehpy.simulate_batch(paper(), {"plant.m": np.ones(3) * 10}, controller=law)
+    assert b.status.tolist() == [0, 1, 0]
+    assert b.metrics["t_stop"][1] == pytest.approx(0.01)
+    r = ehpy.simulate(paper(), controller=lambda t, m, r, s: float("nan") if t > 0.005 else 0.0)
+    assert r.status == 1 and r.metrics["t_stop"] == pytest.approx(0.0051)
+
+
+def test_ctrl_c_stops_within_a_second():
+    sc = paper(**{"sim.t_end": 200.0, "sim.save_every": 1000})
+    timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT))
+    t0 = time.monotonic()
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        ehpy.simulate_batch(sc, {"plant.m": np.ones(64) * 10}, controller=lambda t, m, r, s: np.zeros(64))
+    assert time.monotonic() - t0 < 1.5
+
+
+# ---------------------------------------------------------------------------------------------
+# studies
+
+
+def _study(tmp_path, controllers, n=10, chunk=None):
+    d = tmp_path / "study"
+    d.mkdir(exist_ok=True)
+    shutil.copy(LAWS / "paper_laws.py", d / "my_laws.py")
+    lines = ['scenario = "paper"', f"n = {n}", "seed = 4", "controllers = [" + ", ".join(f'"{c}"' for c in controllers) + "]",
+             "[set]", '"sim.t_end" = 0.2', '"sim.t_skip" = 0.1', f'"sim.control_period" = {TC}',
+             '"noise.position_std" = 1e-6',
+             "[vary]", '"plant.m" = { dist = "uniform", rel = 0.2 }', "[output]", "plots = false", "envelope = 0"]
+    (d / "study.toml").write_text("\n".join(lines) + "\n")
+    return d / "study.toml"
+
+
+def test_a_study_pairs_a_python_law_with_builtin_ones(tmp_path):
+    f = _study(tmp_path, ["backstepping-dob", "my_laws.py:Backstepping", "my_laws.py:Raises"])
+    res = st.run_study(f, out=tmp_path / "out", progress=False)
+    df = res.metrics
+    a = df[df.controller == "backstepping-dob"].reset_index(drop=True)
+    b = df[df.controller == "my_laws.py:Backstepping"].reset_index(drop=True)
+    assert (a.status == 0).all() and (b.status == 0).all()
+    np.testing.assert_allclose(b.rmse_e, a.rmse_e, rtol=1e-6)
+    bad = df[df.controller == "my_laws.py:Raises"]
+    assert (bad.status == LAW_ERROR).all()
+
+
+def test_a_study_with_a_python_law_resumes_to_the_same_table(tmp_path, monkeypatch):
+    f = _study(tmp_path, ["backstepping", "my_laws.py:SlidingMode"], n=12)
+    whole = st.run_study(f, out=tmp_path / "whole", progress=False, chunk_size=12).metrics
+    real = st.run_chunk
+    calls = []
+
+    def flaky(*a, **k):
+        calls.append(a[4])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(st.chunks, "run_chunk", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        st.run_study(f, out=tmp_path / "out", progress=False, chunk_size=4)
+    monkeypatch.setattr(st.chunks, "run_chunk", real)
+    res = st.run_study(f, out=tmp_path / "out", progress=False, chunk_size=4, resume=True)
+    pd.testing.assert_frame_equal(res.metrics, whole, check_exact=True)
+    # a changed law is a different study
+    (f.parent / "my_laws.py").write_text((f.parent / "my_laws.py").read_text() + "\n# changed\n")
+    with pytest.raises(ScenarioError, match="different study"):
+        st.run_study(f, out=tmp_path / "out", progress=False, resume=True)
+
+
+def test_a_study_refuses_a_bad_law_before_work(tmp_path):
+    for c, what in [("nope.py:X", "no such file"), ("my_laws.py:Missing", "no callable"),
+                    ("my_laws.txt:P", "must be one of")]:
+        f = _study(tmp_path, [c])
+        with pytest.raises(ScenarioError, match=what):
+            st.run_study(f, out=tmp_path / "out", progress=False)
+        assert not (tmp_path / "out").exists()
+    f = _study(tmp_path, ["my_laws.py:P"])
+    f.write_text(f.read_text().replace(f'"sim.control_period" = {TC}', '"sim.control_period" = 0.0'))
+    with pytest.raises(ScenarioError, match="control_period"):
+        st.run_study(f, out=tmp_path / "out", progress=False)
+
+
+def test_dask_workers_load_the_law_by_path(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    f = _study(tmp_path, ["backstepping-dob", "my_laws.py:Backstepping"], n=4)
+    local = st.run_study(f, out=tmp_path / "local", progress=False, chunk_size=2).metrics
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        remote = st.run_study(f, out=tmp_path / "remote", progress=False, chunk_size=2,
+                              client=cluster.scheduler_address).metrics
+    pd.testing.assert_frame_equal(remote, local, check_exact=True)
