@@ -12,8 +12,9 @@ def test_status_table_has_one_meaning_per_code_and_model():
         assert (model, code) not in seen, (model, code)
         seen[(model, code)] = name
         assert _core.status_text(model, code) == text
-    for model in ("servo", "circuit"):
-        assert sorted(c for m, c in seen if m == model) == [0, 1, 2, 3, 4]
+    # 5: a controller written in Python raised (servo only)
+    assert sorted(c for m, c in seen if m == "servo") == [0, 1, 2, 3, 4, 5]
+    assert sorted(c for m, c in seen if m == "circuit") == [0, 1, 2, 3, 4]
     assert seen[("servo", 2)] == "pressure_range"
     assert seen[("circuit", 2)] == "chamber_volume"
 

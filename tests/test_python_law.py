@@ -13,18 +13,17 @@ import threading
 import time
 from pathlib import Path
 
+import ehpy
 import numpy as np
 import pandas as pd
 import pytest
-
-import ehpy
 from ehpy import study as st
 from ehpy.errors import ScenarioError
 from ehpy.law import LAW_ERROR, LawError
 
 LAWS = Path(__file__).parent / "laws"
 sys.path.insert(0, str(LAWS))
-from paper_laws import P, Backstepping, Raises, SlidingMode  # noqa: E402
+from paper_laws import Backstepping, P, Raises, SlidingMode
 
 TC = 1e-4  # a DSP's period, ten steps of dt = 1e-5
 

@@ -1,5 +1,5 @@
 # Stubs for the compiled core (checked with mypy.stubtest in .ci/run).
-from typing import Any, Callable
+from typing import Any, Callable, final
 
 import numpy as np
 import numpy.typing as npt
@@ -9,11 +9,14 @@ __all__ = [
     "CIRCUIT_ROD_SIGNALS",
     "CIRCUIT_SCALAR_SIGNALS",
     "LANES",
+    "LAW_MEAS",
+    "LAW_REFS",
     "SERVO_METRICS",
     "SERVO_NUMERIC_KEYS",
     "SERVO_SIGNALS",
     "SERVO_STATES",
     "STATUS",
+    "ServoStepper",
     "__version__",
     "circuit_guidance",
     "circuit_metric_names",
@@ -117,3 +120,39 @@ def servo_rhs(
     refs: list[float] | None = None,
     d: float | None = None,
 ) -> tuple[list[float], float]: ...
+
+LAW_MEAS: list[str]
+LAW_REFS: list[str]
+
+@final
+class ServoStepper:
+    def __new__(
+        cls,
+        numbers: dict[str, float],
+        texts: dict[str, str],
+        tables: dict[str, tuple[list[float], list[float]]],
+        keys: list[str],
+        values: npt.NDArray[np.float64],
+        keep: bool,
+        threads: int | None = None,
+        first_index: int = 0,
+        meas_dict: dict[str, Any] | None = None,
+        refs_dict: dict[str, Any] | None = None,
+    ) -> ServoStepper: ...
+    @property
+    def meas(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def refs(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def meas_rows(self) -> list[tuple[str, int]]: ...
+    @property
+    def ref_names(self) -> list[str]: ...
+    @property
+    def t(self) -> float: ...
+    @property
+    def done(self) -> bool: ...
+    @property
+    def n(self) -> int: ...
+    def advance(self, u: Any) -> float | None: ...
+    def stop(self, status: int) -> None: ...
+    def finish(self) -> dict[str, Any]: ...

@@ -9,8 +9,8 @@ period, so a period costs one law call and one call into the core.
 
 from __future__ import annotations
 
-import importlib.util
 import hashlib
+import importlib.util
 import math
 import os
 from collections.abc import Mapping
@@ -24,7 +24,7 @@ from .errors import ScenarioError
 from .result import BatchResult, Result
 from .scenario import Scenario
 
-__all__ = ["LAW_ERROR", "LAW_MARKER", "is_law_spec", "LawError", "law_name", "load_law", "run_law"]
+__all__ = ["LAW_ERROR", "LAW_MARKER", "LawError", "is_law_spec", "law_name", "load_law", "run_law"]
 
 #: status of a run whose law raised (docs/status.md)
 LAW_ERROR = 5
@@ -129,8 +129,8 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     A law that raises ends the run: one run raises :class:`LawError`; in a batch every run
     still going gets status 5 and the message in ``invalid``.
     """
-    from .models.servo import SERVO_METRICS, SERVO_SIGNALS, ServoModel, both_keys
     from .models.base import columns
+    from .models.servo import SERVO_METRICS, SERVO_SIGNALS, ServoModel, both_keys
 
     if not isinstance(sc.model_impl, ServoModel):
         raise ScenarioError(sc.source, "model", sc.model, "a law written in Python drives a servo scenario"
@@ -173,34 +173,35 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     first = True
     advance = st.advance
     while t is not None:
+        tk: float = t
         try:
-            out = law(t, meas, ref, state)
+            out = law(tk, meas, ref, state)
         except KeyboardInterrupt:
             raise
         except Exception as e:
-            failure = f"law {name!r} raised at t = {t:.9g} s: {type(e).__name__}: {e}"
+            failure = f"law {name!r} raised at t = {tk:.9g} s: {type(e).__name__}: {e}"
             if scalar:
                 raise LawError(failure) from e
             break
         if type(out) is dict or isinstance(out, Mapping):
-            u, more = _split(out, name, t)
+            u, more = _split(out, name, tk)
             if record and more:
                 for k, v in more.items():
                     extras.setdefault(k, [math.nan] * len(extra_t)).append(v)
             if record:
-                extra_t.append(t)
+                extra_t.append(tk)
                 for k, col in extras.items():
                     if len(col) < len(extra_t):
                         col.append(math.nan)
         else:
             u = out
         if first:
-            u = _check_u(u, n, name, t)
+            u = _check_u(u, n, name, tk)
             first = False
         try:
             t = advance(u)
         except (TypeError, ValueError):
-            t = advance(_check_u(u, n, name, t))
+            t = advance(_check_u(u, n, name, tk))
     if failure is not None:
         st.stop(LAW_ERROR)
     res = st.finish()

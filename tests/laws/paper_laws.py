@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-PAPER = dict(m=10.0, k=50.0, b=1000.0, ap=4.812e-4, beta_e=1.8e9, vt=6.2e-5, ctl=2.48815e-14,
-             w=5.2e-3, rho=840.0, cd=0.6, kv=1.33e-5, ps=12e6)
+PAPER = {"m": 10.0, "k": 50.0, "b": 1000.0, "ap": 4.812e-4, "beta_e": 1.8e9, "vt": 6.2e-5, "ctl": 2.48815e-14,
+             "w": 5.2e-3, "rho": 840.0, "cd": 0.6, "kv": 1.33e-5, "ps": 12e6}
 
 
 class Backstepping:

@@ -18,9 +18,9 @@ import numpy as np
 from .. import _toml
 from .._core import __version__
 from ..errors import ScenarioError
+from ..law import is_law_spec
 from ..models import Model
 from ..models.base import available_bytes
-from ..law import is_law_spec
 from ..scenario import Scenario, builtin_names
 from ..schema import did_you_mean
 from .distributions import Dist, _int, _parse_dist
