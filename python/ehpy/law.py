@@ -183,7 +183,8 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
             if scalar:
                 raise LawError(failure) from e
             break
-        if type(out) is dict or isinstance(out, Mapping):
+        tp = type(out)
+        if tp is dict or (tp is not float and tp is not np.ndarray and isinstance(out, Mapping)):
             u, more = _split(out, name, tk)
             if record and more:
                 for k, v in more.items():
