@@ -20,9 +20,9 @@ use pyo3::types::{PyDict, PyFloat, PyList};
 use rayon::prelude::*;
 use std::sync::Arc;
 
-/// Run-steps per period above which a period is spread over the pool (below, a hand-off to
-/// the workers costs more than the period).
-const PARALLEL_STEPS: usize = 20_000;
+/// Run-steps per period above which a period is spread over the pool (about 50 µs of work;
+/// below, a hand-off to the workers costs more than it saves).
+const PARALLEL_STEPS: usize = 1_500;
 
 enum Lanes {
     One(Box<External<1>>),

@@ -68,6 +68,8 @@ pub struct External<const L: usize> {
     imp_idx: [usize; NX],
     imp_n: usize,
     keep: bool,
+    /// the stages' derivatives and state, kept between steps (as `run_inner` keeps them)
+    k: [X<L>; 5],
     /// [lane][signal][sample], as `Group::run` writes it (empty for metrics only)
     pub traj: Vec<f64>,
     done: bool,
@@ -109,6 +111,7 @@ impl<const L: usize> External<L> {
             imp_idx: [0; NX],
             imp_n: 0,
             keep,
+            k: [[V::splat(0.0); NX]; 5],
             traj: if keep {
                 vec![f64::NAN; L * SIGNALS.len() * nsave]
             } else {
@@ -165,6 +168,7 @@ impl<const L: usize> External<L> {
     }
 
     /// Grid point i's signals and noise (the exogenous generators advance once per point).
+    #[inline(always)]
     fn prepare(&mut self) {
         let (i, dt) = (self.i, self.g.sim.dt);
         let t = i as f64 * dt;
@@ -183,6 +187,7 @@ impl<const L: usize> External<L> {
         self.s0 = self.g.sig::<0>(&self.exo, t, At::Grid, &self.x);
     }
 
+    #[inline(always)]
     fn ps_meas(&self) -> V<L> {
         if self.g.flags.pump {
             self.x[ix::PS]
@@ -192,6 +197,7 @@ impl<const L: usize> External<L> {
     }
 
     /// The estimates at the sample: (v used by the DOBs, v̂, d̂, D̂3).
+    #[inline(always)]
     fn estimates(&self, y: V<L>, x3: V<L>) -> (V<L>, V<L>, V<L>, V<L>) {
         let (g, x, f) = (&self.g, &self.x, &self.g.flags);
         let zero = V::splat(0.0);
@@ -260,7 +266,37 @@ impl<const L: usize> External<L> {
 
     /// Holds u over one control period: the estimators take their Euler step with it, the
     /// plant integrates to the next sample (or t_end). Returns true when the run has ended.
+    /// Compiled for the CPU's vector features as `Group::run` is, with the same numbers.
     pub fn advance(&mut self, u: V<L>) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = std::is_x86_feature_detected!("fma");
+            if L >= 8 && fma && std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
+                return unsafe { self.advance_avx512(u) };
+            }
+            if fma && std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 and FMA, checked just above.
+                return unsafe { self.advance_avx2(u) };
+            }
+        }
+        self.advance_inner(u)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn advance_avx2(&mut self, u: V<L>) -> bool {
+        self.advance_inner(u)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn advance_avx512(&mut self, u: V<L>) -> bool {
+        self.advance_inner(u)
+    }
+
+    #[inline(always)]
+    fn advance_inner(&mut self, u: V<L>) -> bool {
         if self.done {
             return true;
         }
@@ -296,6 +332,7 @@ impl<const L: usize> External<L> {
 
     /// The estimators' rates at the sample with the law's u (as `Group::controller` has them
     /// with its own u).
+    #[inline(always)]
     fn observer_rates(&self, y: V<L>, x3: V<L>, v: V<L>, u: V<L>) -> X<L> {
         let (g, x, f) = (&self.g, &self.x, &self.g.flags);
         let (gn, m, k) = (&g.gains, &g.model, &g.k);
@@ -336,6 +373,7 @@ impl<const L: usize> External<L> {
     }
 
     /// Records grid point i and integrates to i + 1 (as `run_inner` does); true at the end.
+    #[inline(always)]
     fn grid_step(&mut self) -> bool {
         let g = &self.g;
         let sim = &g.sim;
@@ -343,12 +381,12 @@ impl<const L: usize> External<L> {
         let t = i as f64 * dt;
         let f = g.flags;
         let z = [V::splat(0.0); NX];
-        let (mut k1, mut k2, mut k3, mut k4, mut tmp) = (z, z, z, z, z);
+        let [k1, k2, k3, k4, tmp] = &mut self.k;
         let held = Some(&self.held);
         let x = &mut self.x;
         let noise = self.noise;
         let s0 = self.s0;
-        let aux = g.rhs::<0, true>(t, false, x, &s0, noise, held, &mut k1);
+        let aux = g.rhs::<0, true>(t, false, x, &s0, noise, held, k1);
         let z0 = V::splat(0.0);
         let probe =
             (x[ix::X1] * z0 + x[ix::X2] * z0) + (x[ix::X3] * z0 + aux.ctl.u * z0) + aux.ps * z0;
@@ -418,7 +456,7 @@ impl<const L: usize> External<L> {
         let act = &self.act[..];
         let h = dt;
         match sim.method {
-            Method::Euler => explicit::euler(x, act, V::splat(h), &k1),
+            Method::Euler => explicit::euler(x, act, V::splat(h), k1),
             Method::Implicit => {
                 let sd = self
                     .sdirk
@@ -455,24 +493,24 @@ impl<const L: usize> External<L> {
                 let th = t + 0.5 * h;
                 let sh = g.sig::<0>(exo, th, At::Half, x);
                 let hh = V::splat(0.5 * h);
-                explicit::stage_state(&mut tmp, x, act, hh, &k1, ix::X3, &aux.dx3);
+                explicit::stage_state(tmp, x, act, hh, k1, ix::X3, &aux.dx3);
                 let sh = if f.filtered {
-                    g.sig::<0>(exo, th, At::Half, &tmp)
+                    g.sig::<0>(exo, th, At::Half, tmp)
                 } else {
                     sh
                 };
-                let a2 = g.rhs::<0, false>(th, false, &tmp, &sh, noise, held, &mut k2);
-                explicit::stage_state(&mut tmp, x, act, hh, &k2, ix::X3, &a2.dx3);
+                let a2 = g.rhs::<0, false>(th, false, tmp, &sh, noise, held, k2);
+                explicit::stage_state(tmp, x, act, hh, k2, ix::X3, &a2.dx3);
                 let sh = if f.filtered {
-                    g.sig::<0>(exo, th, At::Half, &tmp)
+                    g.sig::<0>(exo, th, At::Half, tmp)
                 } else {
                     sh
                 };
-                let a3 = g.rhs::<0, false>(th, false, &tmp, &sh, noise, held, &mut k3);
-                explicit::stage_state(&mut tmp, x, act, V::splat(h), &k3, ix::X3, &a3.dx3);
-                let s1 = g.sig::<0>(exo, t1, At::End, &tmp);
-                let a4 = g.rhs::<0, false>(t1, true, &tmp, &s1, noise, held, &mut k4);
-                explicit::rk4_update(x, act, h, [&k1, &k2, &k3, &k4], ix::X3, &a4.dx3);
+                let a3 = g.rhs::<0, false>(th, false, tmp, &sh, noise, held, k3);
+                explicit::stage_state(tmp, x, act, V::splat(h), k3, ix::X3, &a3.dx3);
+                let s1 = g.sig::<0>(exo, t1, At::End, tmp);
+                let a4 = g.rhs::<0, false>(t1, true, tmp, &s1, noise, held, k4);
+                explicit::rk4_update(x, act, h, [&*k1, &*k2, &*k3, &*k4], ix::X3, &a4.dx3);
             }
         }
         false
