@@ -7,6 +7,11 @@
    batch (target: <= 2x its time).
 
     python benches/python_law.py [--t-end T] [--repeat R] [--threads N]
+
+On a shared machine wall-clock times swing with the load; `--threads 1` compares one core with
+one core. A load-independent check counts instructions: run a batch under
+`valgrind --tool=callgrind` for two t_end values and compare the differences (the work per
+simulated second) of the built-in law and the Python law.
 """
 
 from __future__ import annotations
