@@ -219,6 +219,8 @@ impl ServoStepper {
         };
         let mut groups = Vec::new();
         let mut invalid = Vec::new();
+        // a measurement is offered when any run has it (a spool lag varied across the batch)
+        let mut offer = offered(&base);
         let mut run = 0;
         while run < n {
             let cfgs: Vec<ServoConfig> = (run..run + lanes)
@@ -233,6 +235,11 @@ impl ServoStepper {
                     }
                 })
                 .collect();
+            for c in &cfgs {
+                for (o, p) in offer.iter_mut().zip(offered(c)) {
+                    *o |= p;
+                }
+            }
             let runs = |i: usize| (run + i) as u64 + first_index;
             if lanes == 1 {
                 groups.push(Lanes::One(Box::new(External::new(
@@ -262,7 +269,7 @@ impl ServoStepper {
             n_saved: nsave,
             times: (0..nsave).map(|k| (k * se) as f64 * base.sim.dt).collect(),
             steps_per_period: base.sim.control_steps(),
-            offered: offered(&base),
+            offered: offer,
             meas_buf: vec![0.0; nm * n],
             refs_buf: vec![0.0; nr * n],
             u_buf: vec![0.0; n],

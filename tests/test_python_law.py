@@ -145,6 +145,10 @@ def test_meas_and_ref_are_what_the_scenario_offers():
 
     ehpy.simulate_batch(paper(**{"sim.t_end": 0.001}), {"plant.m": np.ones(3) * 10}, controller=vec)
     assert set(shapes.values()) == {(3,)}
+    # a spool lag in one run of a batch offers xv to the law (0 for the runs without one)
+    ehpy.simulate_batch(paper(**{"sim.t_end": 0.001}), {"plant.valve_tau": np.array([0.0, 1e-3, 0.0])},
+                        controller=vec)
+    assert "xv" in shapes
 
 
 def test_extra_signals_are_recorded():
