@@ -188,7 +188,7 @@ def test_stability_gamma_and_bound_against_closed_form():
                                                   (30.0, 500.0, 0.5, 0.5, 1000.0)])
 def test_stability_bound_other_gains(m, k2, l0, theta, ddmax):
     from ehpy.stability import check
-    sc = paper(**{"plant.m": m, "controller.k2": k2, "controller.l0": l0})
+    sc = paper(**{"plant+model.m": m, "controller.k2": k2, "controller.l0": l0})
     rep = check(sc.resolved, ddmax=ddmax, theta=theta)
     g = (4 * m ** 2 * l0 * k2 - 1) / (4 * m ** 2 * k2)
     assert math.isclose(rep.gamma, g, rel_tol=1e-12)
@@ -202,7 +202,7 @@ def test_stability_condition_fails_when_gamma_not_positive():
     # 1/l0 ≥ 4 m² k2  <=>  gamma ≤ 0
     m, k2 = 0.1, 1.0
     l0 = 0.9 / (4 * m * m * k2)  # 4 m² l0 k2 = 0.9 < 1
-    sc = paper(**{"plant.m": m, "controller.k2": k2, "controller.l0": l0})
+    sc = paper(**{"plant+model.m": m, "controller.k2": k2, "controller.l0": l0})
     rep = check(sc.resolved)
     assert (4 * m ** 2 * l0 * k2 - 1) < 0
     assert not rep.holds and rep.gamma < 0

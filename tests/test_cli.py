@@ -52,7 +52,7 @@ def test_stability_prints_gamma_and_bound():
     assert p.returncode == 0, p.stderr
     assert "condition holds" in p.stdout and "gamma = 1490" in p.stdout and "ultimate bound" in p.stdout
     p = ehpy_cli("stability", "paper", "--set", "controller.l0=1e-7")
-    assert p.returncode == 1 and "FAILS" in p.stdout
+    assert p.returncode == 3 and "FAILS" in p.stdout  # a failing condition is a result: exit 3
 
 
 BAD = [
@@ -109,7 +109,7 @@ def test_python_api_errors_are_scenario_errors():
 
 def test_result_to_xarray():
     pytest.importorskip("xarray")
-    r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1}))
+    r = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0}))
     ds = r.to_xarray()
     np.testing.assert_array_equal(ds["x1"].values, r["x1"])
     assert ds.attrs["status"] == 0

@@ -266,18 +266,20 @@ def test_cli_refuses_with_one_line_and_force_runs(capsys):
     assert len(err) == 1, err
     assert err[0].startswith("ehpy: error: builtin:paper: sim.dt = 0.001: exceeds the euler stability limit 3.3e-4 s")
     assert 'use method = "implicit", dt <= 3.3e-4, or sim.force = true' in err[0]
-    assert main(args + ["--force"]) == 1  # it runs, and diverges: status 1
+    assert main(args + ["--force"]) == 3  # it runs, and diverges: status 1 (exit 3)
     cap = capsys.readouterr()
     assert "status 1" in cap.out
-    assert cap.err.count("\n") == 1 and cap.err.startswith("ehpy: warning: ")
+    # the warning, then the status line of a run whose status is not 0
+    assert cap.err.count("\n") == 2 and cap.err.startswith("ehpy: warning: ") and "ehpy: status 1" in cap.err
     # an inaccurate (stable) step warns on one line and runs
-    assert main(["simulate", "paper", "--set", "sim.dt=5e-4", "--set", "sim.t_end=0.5"]) == 0
+    assert main(["simulate", "paper", "--set", "sim.dt=5e-4", "--set", "sim.t_end=0.5",
+                 "--set", "sim.t_skip=0.1"]) == 0
     cap = capsys.readouterr()
     assert cap.err.startswith("ehpy: warning: builtin:paper: dt = 5.0e-4 resolves the lightly damped")
 
 
 def test_force_key_and_batches():
-    sc = PAPER.replace(**{"sim.method": "euler", "sim.dt": 1e-3, "sim.t_end": 0.5})
+    sc = PAPER.replace(**{"sim.method": "euler", "sim.dt": 1e-3, "sim.t_end": 0.5, "sim.t_skip": 0.0})
     with pytest.raises(ScenarioError):
         ehpy.simulate(sc)
     assert "force" not in "".join(sc.core_args()[0])  # Python only: never reaches the core
@@ -290,7 +292,7 @@ def test_force_key_and_batches():
     assert np.all(b.status != 0)
     # a stable base whose second run crosses the limit (βe ×1e4: ω_h ≈ 1.6e5 rad/s, RK4 needs
     # dt < 1.7e-5) runs without a warning, and that run alone fails
-    base = PAPER.replace(**{"sim.t_end": 0.5, "sim.dt": 5e-5})
+    base = PAPER.replace(**{"sim.t_end": 0.5, "sim.t_skip": 0.1, "sim.dt": 5e-5})
     with warnings.catch_warnings():
         warnings.simplefilter("error", guidance.StepSizeWarning)
         b = ehpy.simulate_batch(base, {"plant.beta_e": np.array([1.8e9, 1.8e13])})

@@ -98,27 +98,24 @@ def hang_results(tmp_path_factory):
         return dict(zip(HANG_CASES, ex.map(one, HANG_CASES)))
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: balance() in stiffness.rs loops forever once its sums are inf")
 @pytest.mark.parametrize("case", HANG_CASES, ids=[f"{c}-{s}" for c, _, s in HANG_CASES])
 def test_extreme_value_answers_within_seconds(case, hang_results):
     rc, out, err, _ = hang_results[case]
     assert_one_line_answer(rc, out, err)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: balance() hangs simulate_batch as well")
 def test_extreme_value_in_batch_answers_within_seconds():
     rc, out, err, _ = py("""
         import ehpy, numpy as np, warnings
         warnings.simplefilter("ignore")
         sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.6})
         b = ehpy.simulate_batch(sc, {"controller.k1": np.array([350.0, 1e300])})
-        print(list(b.status))
+        print(b.status.tolist())
         """)
     assert_one_line_answer(rc, out, err, allowed=(0,))
     assert out.strip().startswith("[0, ")
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: the hang in balance() holds the GIL, so Ctrl-C is not honoured")
 def test_ctrl_c_during_pre_run_work_is_honoured():
     p = subprocess.Popen([sys.executable, "-m", "ehpy", "simulate", "paper", "--set", "controller.k1=1e300"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), start_new_session=True)
@@ -140,19 +137,16 @@ def test_ctrl_c_during_pre_run_work_is_honoured():
 # ---------------------------------------------------------------------------------------------
 # Item 2: NaN reported as ok; exit codes per outcome
 
-@pytest.mark.xfail(strict=True, reason="issue 17: t_end <= t_skip runs with all metrics NaN and status 0")
 def test_t_end_below_t_skip_is_bad_input():
     with pytest.raises(ScenarioError, match="t_skip|t_end"):
         ehpy.simulate(paper(**{"sim.t_end": 0.1}))
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: t_end <= t_skip exits 0 with NaN metrics")
 def test_t_end_below_t_skip_cli_exit_2():
     rc, _out, err, _ = cli("simulate", "paper", "--set", "sim.t_end=0.1")
     assert rc == 2 and "t_skip" in err and "Traceback" not in err
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: a circuit with t_skip past t_end runs with NaN metrics")
 def test_circuit_t_end_below_t_skip_is_bad_input():
     with pytest.raises(ScenarioError, match="t_skip|t_end"):
         ehpy.simulate(ehpy.Scenario.builtin("hydcyl").replace(**{"sim.t_skip": 0.2}))
@@ -164,15 +158,14 @@ def test_status_0_never_has_nan_metrics_paper():
     assert r.status == 0 and all(np.isfinite(v) for v in r.metrics.values())
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: status 2 (and 1) exit 0 / 1 instead of 3 (cli.cmd_simulate)")
 def test_cli_status_2_exits_3():
-    rc, _out, err, _ = cli("simulate", "paper", "--set", "sim.t_end=0.3", "--set", 'controller.kind="none"',
+    rc, _out, err, _ = cli("simulate", "paper", "--set", "sim.t_end=0.3", "--set", "sim.t_skip=0.1",
+                          "--set", 'controller.kind="none"',
                           "--set", "disturbance.offset=2e4")
     assert rc == 3
     assert "status 2" in err and "t_stop" in err
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: a study whose runs all fail exits 0 (study.py main)")
 def test_study_with_failed_runs_exits_3(tmp_path):
     (tmp_path / "s.toml").write_text(STUDY_FAILING.format(dist="uniform"))
     rc, _out, err, _ = cli("montecarlo", "s.toml", "--out", "o", cwd=str(tmp_path))
@@ -194,7 +187,6 @@ def test_replace_refuses(key, value):
         paper(**{key: value})
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: simulate_batch passes overrides to the core unvalidated")
 @pytest.mark.parametrize("key,value", REFUSED)
 def test_batch_override_refused_like_replace(key, value):
     b = ehpy.simulate_batch(paper(**{"sim.t_end": 0.6}), {key: np.array([value, 0.0 if value < 0 else 1.0])})
@@ -208,8 +200,6 @@ def test_circuit_batch_refuses_negative_q_scale():
     assert list(b.status) == [3, 0] and "pump.q_scale" in b.invalid[0]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: batch overrides are cast with np.asarray(float): complex, "
-                                       "strings and booleans pass")
 @pytest.mark.parametrize("value", [10 + 5j, "12.5", True], ids=["complex", "string", "bool"])
 def test_batch_override_types(value):
     sc = paper(**{"sim.t_end": 0.6})
@@ -242,8 +232,6 @@ plots = false
 """
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: batch.rs probes a varied key by setting it to 0.0, which "
-                                       "levant_order and save_every refuse")
 @pytest.mark.parametrize("key,values", [("controller.levant_order", "[1, 2]"), ("sim.save_every", "[1, 10]")])
 def test_study_varies_integer_keys(tmp_path, key, values):
     (tmp_path / "s.toml").write_text(STUDY_VARY.format(key=key, values=values))
@@ -254,13 +242,11 @@ def test_study_varies_integer_keys(tmp_path, key, values):
 # ---------------------------------------------------------------------------------------------
 # Item 5: tracebacks or unclear messages where a one-line error belongs
 
-@pytest.mark.xfail(strict=True, reason="issue 17: an integer beyond a float raises OverflowError (scenario.Num.check)")
 def test_integer_beyond_float_is_scenario_error():
     with pytest.raises(ScenarioError, match="plant.m"):
         ehpy.Scenario.loads("[plant]\nm = 1" + "0" * 400 + "\n")
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: a table time repeated three times raises ValueError at the run")
 def test_table_time_thrice_is_scenario_error():
     text = ('model = "pump-fed"\n[sim]\nt_end = 0.6\n[pump]\n'
             "flow = { t = [0.0, 0.3, 0.3, 0.3], q = [1e-3, 1e-3, 0.0, 1e-3] }\n")
@@ -282,16 +268,12 @@ controllers = ["backstepping-dob"]
 """
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: a study whose every run fails crashes at the scatter plot "
-                                       "(log scale of all-NaN data, study_plots.py)")
 def test_study_all_runs_failed_no_traceback(tmp_path):
     (tmp_path / "s.toml").write_text(STUDY_FAILING.format(dist="loguniform"))
     rc, out, err, _ = cli("montecarlo", "s.toml", "--out", "o", cwd=str(tmp_path))
     assert_one_line_answer(rc, out, err)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: --out is checked only after the run, by os.replace "
-                                       "(result.atomic_write): traceback")
 @pytest.mark.parametrize("where", ["dir", "under_file", "unwritable"])
 def test_simulate_out_bad_place_is_bad_input(tmp_path, where):
     (tmp_path / "d.npz").mkdir()
@@ -304,7 +286,6 @@ def test_simulate_out_bad_place_is_bad_input(tmp_path, where):
     assert time.monotonic() - t0 < LIMIT
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: replace() with an array value raises a ValueError naming no key")
 def test_replace_array_value_names_the_key():
     with pytest.raises(ScenarioError, match="plant.m"):
         paper(**{"plant.m": np.array([1.0, 2.0])})
@@ -322,8 +303,6 @@ def test_batch_fractional_threads_names_the_argument():
         ehpy.simulate_batch(paper(**{"sim.t_end": 0.6}), {"plant.m": [10.0]}, threads=1.5)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: threads / first_index are not checked (OverflowError from "
-                                       "pyo3 naming nothing, or a fraction silently truncated)")
 @pytest.mark.parametrize("kw", [{"threads": -1}, {"first_index": -1}, {"first_index": 0.5}],
                          ids=["threads-neg", "first_index-neg", "first_index-frac"])
 def test_batch_threads_first_index_checked(kw):
@@ -335,8 +314,6 @@ def test_batch_threads_first_index_checked(kw):
 # ---------------------------------------------------------------------------------------------
 # Item 6 (leftovers): a signal during the write of a big --out
 
-@pytest.mark.xfail(strict=True, reason="issue 17: SIGTERM/SIGHUP kill the process before atomic_write removes "
-                                       "its temporary .NAME.npz.*.npz")
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["TERM", "HUP"])
 def test_signal_during_out_write_leaves_nothing(tmp_path, sig):
     p = subprocess.Popen([sys.executable, "-m", "ehpy", "simulate", "paper", "--set", "sim.t_end=8",
@@ -361,7 +338,6 @@ def test_signal_during_out_write_leaves_nothing(tmp_path, sig):
     assert left in ([], ["big.npz"]), left
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: --out naming an existing file says it 'already holds a study'")
 def test_study_out_existing_file_message(tmp_path):
     (tmp_path / "s.toml").write_text(STUDY_VARY.format(key="plant.m", values="[9.0, 10.0]"))
     (tmp_path / "o").write_text("not a directory")
@@ -372,8 +348,6 @@ def test_study_out_existing_file_message(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Item 7: model bugs
 
-@pytest.mark.xfail(strict=True, reason="issue 17: the sampled law reads x[PS] (closed_loop.rs run loop), which "
-                                       "with pump.vs = 0 is never updated: p1 frozen at its initial value")
 def test_sampled_law_sees_algebraic_pump_pressure():
     pf = ehpy.Scenario.builtin("pump-fed").replace(**{
         "sim.t_end": 1.05, "pump.vs": 0.0, "controller.supply": "measured", "sim.force": True, "sim.save_every": 1})
@@ -390,15 +364,13 @@ def test_sampled_law_sees_algebraic_pump_pressure():
     assert np.max(np.abs(samp["u"] - nominal["u"])[w]) > 0.02 * scale
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: disturbance step times are not checked against the time grid")
 def test_disturbance_step_time_off_grid_refused():
     with pytest.raises(ScenarioError, match="step_time"):
         paper(**{"disturbance.step": 1000.0, "disturbance.step_time": 0.300005})
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: a step on grid point i+1 enters the last RK4 stage of step i")
 def test_disturbance_step_on_grid_does_not_leak_into_previous_step():
-    base = paper(**{"sim.t_end": 0.4, "sim.save_every": 1, "controller.kind": "none", "disturbance.amplitude": 0.0})
+    base = paper(**{"sim.t_end": 0.4, "sim.t_skip": 0.1, "sim.save_every": 1, "controller.kind": "none", "disturbance.amplitude": 0.0})
     r0 = ehpy.simulate(base)
     r1 = ehpy.simulate(base.replace(**{"disturbance.step": 1000.0, "disturbance.step_time": 0.3}))
     upto = np.round(r0.t / 1e-5) <= 30000  # every state up to and including t = 0.3
@@ -407,8 +379,6 @@ def test_disturbance_step_on_grid_does_not_leak_into_previous_step():
     assert not np.array_equal(r0["x2"], r1["x2"])  # the step does act afterwards
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: stability.check takes gamma's m from the true plant and "
-                                       "kappa's from the controller's model")
 def test_stability_uses_one_m():
     from ehpy.stability import check
     sc = paper(**{"plant.m": 20.0})  # the controller's model keeps m = 10
@@ -426,8 +396,6 @@ def test_stability_uses_one_m():
     assert any(consistent), (rep.gamma, rep.kappa)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: the sampled-loop guidance reads an eigenvalue of modulus 1 "
-                                       "(a state the P-only law does not use) as divergence")
 def test_guidance_accepts_stable_p_only_pid():
     sc = paper(**{"controller.kind": "pid", "controller.kp": 4000.0, "controller.ki": 0.0, "controller.kd": 0.0,
                   "sim.control_period": 1e-4, "sim.t_end": 1.0})
@@ -445,7 +413,6 @@ def test_forced_p_only_pid_tracks_like_the_continuous_loop():
     assert r.status == 0 and abs(r.metrics["rmse_e"] - cont.metrics["rmse_e"]) < 0.05 * cont.metrics["rmse_e"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: a study varying sim.t_skip past t_end reports status 0 with NaN")
 def test_study_t_skip_past_t_end_not_ok(tmp_path):
     text = STUDY_VARY.format(key="sim.t_skip", values="[0.05, 0.5]").replace('"sim.t_skip" = 0.1\n', "")
     (tmp_path / "s.toml").write_text(text)
@@ -459,7 +426,6 @@ def test_study_t_skip_past_t_end_not_ok(tmp_path):
     assert len(late) > 0 and (late["status"] != 0).all(), late[["sim.t_skip", "status", "rmse_e"]]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: temporaries a kill -9 leaves in a study folder survive --resume")
 def test_resume_cleans_temporaries_of_a_killed_study(tmp_path):
     (tmp_path / "s.toml").write_text(STUDY_VARY.format(key="plant.m", values="[9.0, 10.0]")
                                      .replace("plots = false", "plots = true"))
@@ -473,8 +439,6 @@ def test_resume_cleans_temporaries_of_a_killed_study(tmp_path):
     assert left == [], left
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: no lock: a second study (here --resume) runs into a folder "
-                                       "another study is writing")
 def test_second_study_into_a_busy_out_is_refused(tmp_path):
     text = STUDY_VARY.format(key="plant.m", values="[9.0, 10.0, 11.0]").replace("n = 4", "n = 120") \
         .replace('"sim.t_end" = 0.3', '"sim.t_end" = 1.0')

@@ -398,9 +398,11 @@ def test_package_metadata_is_complete_and_honest():
 
 def test_a_study_without_finite_metrics_draws_its_figures_without_warnings(tmp_path):
     import warnings
-    d = {"scenario": "paper", "n": 3, "set": {"sim.t_end": 0.1}, "output": {"envelope": 2},
-         "vary": {"plant.m": {"dist": "uniform", "low": 8.0, "high": 12.0}}}  # t_skip 0.5 > t_end: NaN metrics
+    d = {"scenario": "paper", "n": 3, "set": {"sim.t_end": 0.1, "sim.t_skip": 0.0}, "output": {"envelope": 2},
+         "vary": {"plant.m": {"dist": "loguniform", "low": 1e-9, "high": 2e-9},
+                  "plant.beta_e": {"dist": "uniform", "low": 1e14, "high": 2e14}}}  # every run fails
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         st = ehpy.montecarlo(d, out=tmp_path / "s", progress=False)
-    assert len(st.out.plots) == 3
+    # no envelope figure: every run failed, so no trajectory to draw; the other two say so in a note
+    assert sorted(p.name for p in st.out.plots) == ["ecdf.png", "scatter.png"]

@@ -88,7 +88,7 @@ def test_dob_cuts_tracking_error_fifty_fold_on_paper():
 
 def test_v3_never_increases_with_exact_states_and_no_load():
     r = run(**{"controller.velocity": "measured", "disturbance.offset": 0.0, "disturbance.amplitude": 0.0,
-               "plant.x0": [0.004, 0.0, 0.0], "sim.t_end": 0.3, "sim.save_every": 5})
+               "plant.x0": [0.004, 0.0, 0.0], "sim.t_end": 0.3, "sim.t_skip": 0.0, "sim.save_every": 5})
     v3 = r["V3"]
     assert v3[0] > 1e-6
     assert np.all(np.diff(v3) <= 1e-12 * v3[0]), np.diff(v3).max()
@@ -96,7 +96,7 @@ def test_v3_never_increases_with_exact_states_and_no_load():
 
 
 def test_lyapunov_signals_are_consistent():
-    r = run(**{"sim.t_end": 0.2})
+    r = run(**{"sim.t_end": 0.2, "sim.t_skip": 0.0})
     assert np.all(r["V1"] <= r["V2"]) and np.all(r["V2"] <= r["V3"])
     np.testing.assert_allclose(r["V1"], 0.5 * r["e"] ** 2, rtol=1e-12, atol=0)
 

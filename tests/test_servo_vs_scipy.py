@@ -17,6 +17,7 @@ SAVE_EVERY = 10
 BASE = {
     "controller.velocity": "measured",
     "sim.t_end": T_END,
+    "sim.t_skip": 0.0,
     "sim.dt": DT,
     "sim.save_every": SAVE_EVERY,
     "sim.method": "rk4",

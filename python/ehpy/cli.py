@@ -1,16 +1,19 @@
-"""The ehpy command line (docs/cli.md). Exit codes: 0 ok, 2 bad input, 130 interrupted, 1 else."""
+"""The ehpy command line (docs/cli.md). Exit codes: 0 ok, 2 bad input, 3 a valid run (or check) whose
+outcome is not ok, 130 interrupted (129 / 143 for SIGHUP / SIGTERM), 1 a bug."""
 
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 from pathlib import Path
 
 from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
-from .status import OK, OUT_OF_RANGE
+from .status import OK
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_NOT_OK, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def _scenario(arg: str, sets: list[str] | None = None):  # type: ignore[no-untyped-def]
@@ -33,6 +36,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         p = getattr(args, opt)
         if p is not None and Path(p).suffix not in allowed:
             raise ScenarioError(f"--{opt}", f"--{opt}", p, "the file must end in " + " or ".join(allowed))
+        if p is not None:
+            check_out_file(f"--{opt}", p)
     sc = _scenario(args.scenario, args.set)
     r = simulate(sc, force=True if args.force else None)
     print(f"{sc.source}: status {r.status} ({r.status_text}), {len(r.t)} samples")
@@ -44,8 +49,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot:
         sc.model_impl.plot(r, args.plot, title=sc.source)
         print(f"wrote {args.plot}")
-    # a run that left the physical range still ran to a result worth reading
-    return EXIT_OK if r.status in (OK, OUT_OF_RANGE) else EXIT_FAILED
+    return EXIT_OK if r.status == OK else not_ok(r.status, r.status_text, r.metrics.get("t_stop"))
+
+
+def not_ok(status: int, text: str, t_stop: float | None) -> int:
+    """One line on stderr for a valid run whose status is not 0; exit code 3."""
+    at = f", t_stop = {t_stop:.6g} s" if t_stop is not None else ""
+    print(f"ehpy: status {status} ({text}){at}", file=sys.stderr)
+    return EXIT_NOT_OK
+
+
+def check_out_file(opt: str, path: str | os.PathLike[str]) -> None:
+    """Refuses, before any work, an output file that could not be written: a directory, a
+    place under a file or a missing / unwritable folder."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    why = None
+    if p.is_dir():
+        why = "is a directory; give a file name"
+    elif not parent.exists():
+        why = f"folder {parent} does not exist" if not any(q.is_file() for q in parent.parents) and not \
+            parent.is_file() else f"{parent} is under a file, not a folder"
+    elif not parent.is_dir():
+        why = f"{parent} is a file, not a folder"
+    elif not os.access(parent, os.W_OK | os.X_OK):
+        why = f"folder {parent} is not writable"
+    if why:
+        raise ScenarioError(opt, opt, str(path), why)
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -113,7 +143,8 @@ def cmd_stability(args: argparse.Namespace) -> int:
     else:
         for line in guidance_lines(sc):
             print("  " + line)
-    return 0 if rep.holds else 1
+    # a condition that fails is a result of a valid check: exit 3, like a run whose status is not 0
+    return EXIT_OK if rep.holds else EXIT_NOT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,10 +221,36 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
     print(f"ehpy: warning: {message}", file=sys.stderr if file is None else file)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised like Ctrl-C so the same clean-up paths remove temporaries."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise Terminated(signum)
+
+
+def _install_signal_handlers() -> dict[int, object]:
+    old: dict[int, object] = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is None:
+            continue
+        try:
+            old[sig] = signal.signal(sig, _terminate)
+        except ValueError:  # not the main thread: leave the process's handlers alone
+            pass
+    return old
+
+
 def main(argv: list[str] | None = None) -> int:
     import warnings
     parser = build_parser()
     args = parser.parse_args(argv)
+    old = _install_signal_handlers()
     try:
         with warnings.catch_warnings():
             # the step-size warnings as one line each, without a source line
@@ -204,11 +261,15 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as e:
         print(f"ehpy: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("ehpy: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as e:
+        sig = getattr(e, "signum", None)
+        print("ehpy: interrupted" + (f" ({signal.Signals(sig).name})" if sig else ""), file=sys.stderr)
+        return 128 + sig if sig else EXIT_INTERRUPTED
     except BrokenPipeError:
         return EXIT_FAILED
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)  # type: ignore[arg-type]
 
 
 if __name__ == "__main__":

@@ -366,6 +366,10 @@ def cmd_fit(args: Any) -> int:
     if args.out:
         for p in res.save(args.out):
             print(f"wrote {p}")
+    if not res.success:
+        import sys
+        print(f"ehpy: the fit did not converge: {res.message}", file=sys.stderr)
+        return 3
     return 0
 
 

@@ -11,6 +11,7 @@ import csv
 import json
 import math
 import os
+import sys
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -285,6 +286,10 @@ def cmd_frequency_response(args: Any) -> int:
     if args.plot:
         fr.plot(args.plot, title=f"{sc.source}: y / yd, measured and linearised")
         print(f"wrote {args.plot}")
+    bad = int(np.count_nonzero(fr.status))
+    if bad:
+        print(f"ehpy: {bad} of {fr.status.size} runs with a status not 0 (the status column)", file=sys.stderr)
+        return 3
     return 0
 
 

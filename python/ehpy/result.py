@@ -338,7 +338,7 @@ class BatchResult:
         >>> sc = ehpy.Scenario.builtin("hydcyl4").replace(**{"sim.t_end": 0.01})
         >>> b = ehpy.simulate_batch(sc, {"cylinder[1].k": np.array([5e4, -1.0])})
         >>> b.status.tolist(), b.invalid[1]
-        ([0, 3], 'cylinder[1].k = -1: must be a finite number > 0')
+        ([0, 3], 'cylinder[1].k = -1.0: must be a number > 0')
         """
         return self.metrics["status"]
 

@@ -75,7 +75,7 @@ class Scenario:
 
     Examples
     --------
-    >>> sc = ehpy.Scenario({"plant": {"m": 12.0}, "sim": {"t_end": 0.5}})
+    >>> sc = ehpy.Scenario({"plant": {"m": 12.0}, "sim": {"t_end": 1.0}})
     >>> sc.model, sc.get("plant.m"), sc.get("controller.model.m")
     ('servo', 12.0, 12.0)
     """
@@ -261,6 +261,9 @@ class Scenario:
         """raw with dotted keys set as :meth:`replace` sets them (without pinning anything)."""
         for key, value in changes.items():
             if hasattr(value, "item") and callable(value.item):
+                if getattr(value, "size", 1) != 1:
+                    raise ScenarioError(source or self.source, key, value, "must be one value, not an array "
+                                        "(simulate_batch takes an array per key)")
                 value = value.item()  # numpy scalars
             self.model_impl.set_key(raw, self.resolved, key, value, source or self.source)
         return raw

@@ -27,15 +27,27 @@ def did_you_mean(key: str, known: Any) -> str:
     return f"; did you mean {close[0]}?" if close else ""
 
 
+# Magnitudes a physical value (SI units) can meaningfully take: beyond them the loop's matrices
+# overflow or underflow (1e300 gains, 5e-324 areas) and a run says nothing. 0 stays allowed.
+MAGNITUDE = (1e-20, 1e20)
+
+
 class Num:
     def __init__(self, default: float, *, gt: float | None = None, ge: float | None = None,
-                 integer: bool = False, inf: bool = False, choices: tuple[int, ...] | None = None):
+                 integer: bool = False, inf: bool = False, choices: tuple[int, ...] | None = None,
+                 magnitude: tuple[float, float] | None = MAGNITUDE):
         self.default, self.gt, self.ge, self.integer, self.inf, self.choices = default, gt, ge, integer, inf, choices
+        self.magnitude = None if integer else magnitude
 
     def check(self, source: str, key: str, v: Any) -> float:
         kind = "an integer" if self.integer else "a number"
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
+        if isinstance(v, int):
+            try:
+                float(v)
+            except OverflowError:
+                raise ScenarioError(source, key, v, f"must be {kind}{self._range()}{self._magnitude()}") from None
         if self.integer and (isinstance(v, float) and not v.is_integer()):
             raise ScenarioError(source, key, v, f"must be an integer{self._range()}")
         if math.isnan(v) or (math.isinf(v) and not (self.inf and v > 0)):
@@ -47,7 +59,17 @@ class Num:
             raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
         if self.choices is not None and v not in self.choices:
             raise ScenarioError(source, key, v, f"must be one of {', '.join(map(str, self.choices))}")
+        if self.magnitude is not None and v != 0 and not math.isinf(v):
+            lo, hi = self.magnitude
+            if not lo <= abs(v) <= hi:
+                raise ScenarioError(source, key, v, f"must be {kind}{self._range()}{self._magnitude()}")
         return int(v) if self.integer else float(v)
+
+    def _magnitude(self) -> str:
+        if self.magnitude is None:
+            return ""
+        lo, hi = self.magnitude
+        return f" of magnitude {lo:g} to {hi:g} (or 0)" if self.gt is None else f" from {lo:g} to {hi:g}"
 
     def _range(self) -> str:
         if self.gt is not None:

@@ -15,6 +15,7 @@ from .models.servo import SERVO_METRICS, SERVO_SIGNALS
 from .result import BatchResult, Result
 from .scenario import Scenario
 from .schema import did_you_mean
+from .status import INVALID
 
 __all__ = ["SERVO_METRICS", "SERVO_SIGNALS", "BatchResult", "simulate", "simulate_batch"]
 
@@ -160,7 +161,14 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         if k not in allowed:
             raise ScenarioError(sc.source, k, "override", "not a numeric scenario key"
                                 + (did_you_mean(k, allowed) or ";") + " numeric keys: " + ", ".join(sorted(allowed)))
-        a = np.asarray(overrides[k], dtype=np.float64)
+        raw = np.asarray(overrides[k])
+        if raw.dtype.kind not in "iuf":
+            # complex, text, booleans and mixed objects are no numbers (np.float64 would cast them)
+            raise ScenarioError(sc.source, k, overrides[k], "overrides must be real numbers (int or float arrays)")
+        try:
+            a = raw.astype(np.float64)
+        except OverflowError:
+            raise ScenarioError(sc.source, k, "override", "an integer beyond the range of a float") from None
         if a.ndim != 1:
             raise ValueError(f"overrides[{k!r}] must be a 1-D array, got shape {a.shape}")
         if n is not None and len(a) != n:
@@ -169,6 +177,14 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         cols[k] = a
     if n is None:
         n = 1
+    threads = _count_arg("threads", threads, 1, _MAX_THREADS, none_ok=True)
+    first_index = _count_arg("first_index", first_index, 0, 2 ** 62)
+    refused = _refused_runs(sc, cols, n)
+    # a refused run's values go to the core as NaN, which it refuses at once (status 3)
+    core_cols = {k: v.copy() for k, v in cols.items()}
+    for i in refused:
+        for v in core_cols.values():
+            v[i] = np.nan
     want = keep == "trajectories"
     model.check_fits(sc, n, want)
     bar = None
@@ -182,7 +198,51 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         def cb(d: int) -> None:
             bar.update(d - bar.n)
     try:
-        return model.batch(sc, cols, n, want, threads, cb, int(first_index))
+        b = model.batch(sc, core_cols, n, want, threads, cb, int(first_index))
     finally:
         if bar is not None:
             bar.close()
+    for k, v in cols.items():
+        b.metrics[k] = v  # the table keeps the values asked for
+    if refused:
+        rows = np.fromiter(refused, dtype=np.int64)
+        for m in b.metric_names:
+            b.metrics[m][rows] = INVALID if m == "status" else np.nan
+        for tr in b.trajectories.values():
+            tr[rows] = np.nan
+        b.invalid.update(refused)
+    return b
+
+
+_MAX_THREADS = max(256, 4 * (os.cpu_count() or 1))
+
+
+def _count_arg(name: str, v: Any, lo: int, hi: int, none_ok: bool = False) -> Any:
+    if v is None and none_ok:
+        return None
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise TypeError(f"{name} = {v!r}: must be an integer from {lo} to {hi}")
+    if not lo <= v <= hi:
+        raise ValueError(f"{name} = {v!r}: must be an integer from {lo} to {hi}")
+    return int(v)
+
+
+def _refused_runs(sc: Scenario, cols: Mapping[str, np.ndarray], n: int) -> dict[int, str]:
+    """Run index to the reason ``replace()`` refuses its values: a batch run passes the checks
+    of a single scenario (ranges, types, t_skip < t_end, times on the grid)."""
+    refused: dict[int, str] = {}
+    seen: dict[tuple[float, ...], str | None] = {}
+    keys = list(cols)
+    for i in range(n):
+        vals = tuple(float(cols[k][i]) for k in keys)
+        if vals not in seen:
+            try:
+                sc.replace(**dict(zip(keys, vals)))
+                seen[vals] = None
+            except ScenarioError as e:
+                seen[vals] = str(e).removeprefix(f"{sc.source}: ") if sc.source else str(e)
+        reason = seen[vals]
+        if reason is not None:
+            refused[i] = reason
+    return refused
+

@@ -96,17 +96,18 @@ def check(resolved: Mapping[str, Any], ddmax: float | None = None, theta: float 
     if not 0 < theta < 1:
         raise ValueError(f"theta = {theta}: must be in (0, 1)")
     ctl = resolved["controller"]
-    m = float(resolved["plant"]["m"])
+    mod = ctl["model"]
+    # the theorem is about the design: gamma and kappa both from the controller's model
+    m = float(mod["m"])
     k1, k2, k3, l0 = (float(ctl[k]) for k in ("k1", "k2", "k3", "l0"))
     if ddmax is None:
         ddmax = disturbance_rate_bound(resolved["disturbance"])
     g = gamma(m, l0, k2) if k2 > 0 else -math.inf
     rep = StabilityReport(m, k1, k2, k3, l0, g, 1 / l0 if l0 > 0 else math.inf, 4 * m * m * k2, ddmax, theta,
                           math.nan, math.nan)
-    mod = resolved["controller"]["model"]
-    c2 = float(mod["b"]) - float(mod["m"]) * (k1 + k2)
-    rep.kappa = (c2 / float(mod["m"]) - l0) / float(mod["ap"])
-    rep.gamma_exact = g - rep.kappa ** 2 / (4 * k3) if k3 > 0 else -math.inf
+    c2 = float(mod["b"]) - m * (k1 + k2)
+    rep.kappa = (c2 / m - l0) / float(mod["ap"])
+    rep.gamma_exact = g - rep.kappa * rep.kappa / (4 * k3) if k3 > 0 else -math.inf  # inf, never OverflowError
     if rep.holds:
         rep.v30_level = ddmax ** 2 / (4 * g * theta)
         rep.v3_bound = v3_sup(k1, k2, k3, g, m, ddmax, theta)

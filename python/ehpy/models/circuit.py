@@ -206,6 +206,9 @@ def _check_numerics(r: dict[str, Any], source: str) -> None:
         raise ScenarioError(source, "sim.t_end", t_end, f"must be a multiple of sim.dt = {dt!r}")
     if round(n) > MAX_STEPS:
         raise ScenarioError(source, "sim.dt", dt, f"gives {n:.3g} steps to t_end = {t_end!r}: at most {_e(MAX_STEPS)}")
+    if sim["t_skip"] >= t_end:
+        raise ScenarioError(source, "sim.t_skip", sim["t_skip"],
+                            f"must be below sim.t_end = {t_end!r} (the metrics are over t >= t_skip)")
     tables = [("pump.flow", r["pump"]["flow"]), ("valve.area", r["valve"]["area"])]
     tables += [(f"cylinder[{i + 1}].area", c["area"]) for i, c in enumerate(r["cylinder"]) if "area" in c]
     for key, tb in tables:

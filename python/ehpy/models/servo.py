@@ -112,6 +112,28 @@ def _resolve_servo(raw: dict[str, Any], source: str) -> dict[str, Any]:
     return resolve_section(SERVO_SCHEMA, data, source, "")
 
 
+def _check_times(r: Mapping[str, Any], source: str) -> None:
+    """What the schema's ranges cannot see: t_skip against t_end, step times on the grid, a
+    table time given at most twice (a step)."""
+    from .circuit import off_grid  # one definition of "on the grid" (the core's)
+    sim = r["sim"]
+    if sim["t_skip"] >= sim["t_end"]:
+        raise ScenarioError(source, "sim.t_skip", sim["t_skip"],
+                            f"must be below sim.t_end = {sim['t_end']!r} (the metrics are over t >= t_skip)")
+    for sec in ("disturbance", "flow_disturbance"):
+        d = r[sec]
+        if d["step"] != 0 and off_grid([d["step_time"]], sim["dt"], sim["t_end"]) is not None:
+            raise ScenarioError(source, f"{sec}.step_time", d["step_time"],
+                                f"not on the time grid i·dt (dt = {sim['dt']!r}); move it or change sim.dt")
+    for key in TABLE_KEYS:
+        sec, _, name = key.partition(".")
+        t = r[sec][name]["t"]
+        for a, b, c in zip(t, t[1:], t[2:]):
+            if a == b == c:
+                raise ScenarioError(source, f"{key}.t", t, f"time {a!r} given three times: a step repeats a "
+                                    "time once, at most")
+
+
 def to_core(resolved: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, str], dict[str, tuple[list[float], list[float]]]]:
     """Flattens a resolved servo scenario into numbers, texts and tables for the Rust core."""
     numbers: dict[str, float] = {}
@@ -149,6 +171,7 @@ class ServoModel(Model):
 
     def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
         resolved = _resolve_servo(dict(raw), source)
+        _check_times(resolved, source)
         msg = validate_servo(*to_core(resolved))
         if msg:
             raise ScenarioError(source, "", "", msg)

@@ -116,6 +116,11 @@ def _legend_or_note(ax: Any, **kw: Any) -> None:
                 va="center", fontsize=9, color="0.4")
 
 
+def _positive(values: Any) -> bool:
+    v = np.asarray(values, dtype=float)
+    return bool(np.any(np.isfinite(v) & (v > 0)))
+
+
 def plot_scatter(df: Any, spec: Any, path: Path, metric: str = "rmse_e") -> Path:
     """The metric against each sampled parameter, per controller (failed runs left out)."""
     col = _colors(spec.controllers)
@@ -130,9 +135,13 @@ def plot_scatter(df: Any, spec: Any, path: Path, metric: str = "rmse_e") -> Path
         for c in spec.controllers:
             rows = ok[ok["controller"] == c]
             ax.scatter(rows[dist.key], rows[metric] * 1e3, s=size, color=col[c], alpha=0.6, lw=0, label=c)
-        if dist.dist in ("loguniform", "lognormal"):
+        # a log axis needs a positive value to scale (a study whose runs all failed has none)
+        if dist.dist in ("loguniform", "lognormal") and _positive(ok[dist.key]):
             ax.set_xscale("log")
-        ax.set_yscale("log")
+        if _positive(ok[metric]):
+            ax.set_yscale("log")
+        else:
+            _legend_or_note(ax)
         ax.set_xlabel(label(dist.key, family_of(spec.scenario.model)))
         ax.set_ylabel(f"{metric} [mm]")
         ax.grid(True, which="both", alpha=0.3)
@@ -225,7 +234,7 @@ def plot_scatter_circuit(df: Any, spec: Any, path: Path) -> Path:
         block = axes[r * per:(r + 1) * per].ravel()
         for ax, dist in zip(block, spec.vary):
             ax.scatter(ok[dist.key], ok[m] * scale, s=size, alpha=0.6, lw=0)
-            if dist.dist in ("loguniform", "lognormal"):
+            if dist.dist in ("loguniform", "lognormal") and _positive(ok[dist.key]):
                 ax.set_xscale("log")
                 ax.xaxis.set_minor_formatter(NullFormatter())  # minor labels collide within a decade
             ax.set_xlabel(label(dist.key, family_of(spec.scenario.model)))

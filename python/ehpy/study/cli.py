@@ -46,4 +46,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         print(f"trajectories: {st.out.trajectories}")
     for p in st.out.plots:
         print(f"plot:     {p}")
+    if failed:
+        import sys
+        print(f"ehpy: {failed} of {len(st.metrics)} runs failed (status not 0; see the status column of "
+              f"{st.out.metrics})", file=sys.stderr)
+        return 3
     return 0

@@ -17,6 +17,7 @@ from ..errors import ScenarioError
 from ..result import atomic_write
 from .chunks import DEFAULT_CHUNK, _combine, _done_ranges, _pending, _write_chunk, _write_npz
 from .executors import DaskExecutor, LocalExecutor, _get_client, executor
+from .lock import check_out_dir, study_lock
 from .resume import StudyPaths, _manifest, _read_manifest, _write_manifest, default_out
 from .sampling import noise_seeds
 from .spec import StudySpec, load_study
@@ -111,6 +112,13 @@ def run_in_memory(study: Any, **kwargs: Any) -> Study:
 
 def _start(spec: StudySpec, out: str | os.PathLike | None, ex: Executor, progress: bool, resume: bool, chunk_size: int | None, t0: float) -> Study:
     outdir = Path(out) if out is not None else default_out(spec)
+    check_out_dir(outdir)
+    with study_lock(outdir):
+        return _start_locked(spec, outdir, ex, progress, resume, chunk_size, t0)
+
+
+def _start_locked(spec: StudySpec, outdir: Path, ex: Executor, progress: bool, resume: bool, chunk_size: int | None,
+                  t0: float) -> Study:
     paths = StudyPaths(dir=outdir, manifest=outdir / "study.json", metrics=outdir / "metrics.parquet",
                        summary=outdir / "summary.md")
     chunks = outdir / "chunks"

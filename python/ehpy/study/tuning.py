@@ -642,4 +642,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(f"tune:     {r.out / 'tune.json'}")
     for p in r.plots:
         print(f"plot:     {p}")
+    if not d["feasible"]:
+        import sys
+        print("ehpy: no feasible gains found (the constraints hold for none)", file=sys.stderr)
+        return 3
     return 0

@@ -114,17 +114,13 @@ pub fn run_batch_on(
             "override values do not match keys × runs".into(),
         ));
     }
+    // a known key reads back (probing by setting a value would refuse levant_order = 0)
     for key in &ov.keys {
-        base.clone()
-            .set(key, 0.0)
-            .or_else(|e| {
-                if e.contains("unknown") {
-                    Err(e)
-                } else {
-                    Ok(())
-                }
-            })
-            .map_err(BatchError::Invalid)?;
+        if base.get(key).is_none() {
+            return Err(BatchError::Invalid(format!(
+                "unknown or invalid numeric key {key}"
+            )));
+        }
     }
     let structural = ov.structural();
     if structural && keep {

@@ -99,9 +99,17 @@ impl<const L: usize> Group<L> {
         };
         let zero = V::splat(0.0);
         let ds = if self.dist_sine { pick(&exo.d).0 } else { zero };
-        let d = Self::dist_value(&self.dist, ds, t);
+        // a step acts from the step that starts on its grid point: decided at the middle of the
+        // step this stage belongs to, so a step on t_(i+1) stays out of step i's last stage
+        let half = 0.5 * self.sim.dt;
+        let ts = match at {
+            At::Grid => t + half,
+            At::Half => t,
+            At::End => t - half,
+        };
+        let d = Self::dist_value(&self.dist, ds, ts);
         let qd = if f.fdist {
-            Self::dist_value(&self.fdist, pick(&exo.q).0, t)
+            Self::dist_value(&self.fdist, pick(&exo.q).0, ts)
         } else {
             zero
         };

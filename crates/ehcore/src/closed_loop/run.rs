@@ -213,7 +213,13 @@ impl<const L: usize> Group<L> {
             let sampled = if nc > 0 {
                 if ctl_count == 0 {
                     // discrete controller: u_k from the estimates at t_k, then Euler on them
-                    let ps_meas = if f.pump { x[ix::PS] } else { self.plant.ps };
+                    // with vs = 0 p1 is algebraic (x[PS] is not advanced): the supply, as the rhs sees it
+                    let ps_meas = if f.pump {
+                        let q = self.pump.q_scale * Self::table(&self.s.pump_flow, t, false);
+                        self.supply(true, q, x[ix::XV], &x)
+                    } else {
+                        self.plant.ps
+                    };
                     let mut d = z;
                     held = self.controller::<FAST>(
                         t,

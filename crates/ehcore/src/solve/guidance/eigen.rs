@@ -26,7 +26,21 @@ pub fn pressure_mode_name(v: &[f64], single: &str, cylinder: &str) -> String {
 /// mix entries from 1e-5 to 1e15, and without balancing the eigenvalues of the slower modes
 /// are lost to rounding.
 pub fn balanced_eigenvalues(a: &DMatrix<f64>) -> Vec<Complex<f64>> {
-    balance(a).0.complex_eigenvalues().iter().copied().collect()
+    eigenvalues(balance(a).0)
+}
+
+/// Eigenvalues by a bounded Schur iteration: NaN for a matrix with a non-finite entry or when
+/// the iteration gives up (nalgebra's own `complex_eigenvalues` iterates without a bound).
+pub(crate) fn eigenvalues(a: DMatrix<f64>) -> Vec<Complex<f64>> {
+    let n = a.nrows();
+    let nan = vec![Complex::new(f64::NAN, f64::NAN); n];
+    if a.iter().any(|v| !v.is_finite()) {
+        return nan;
+    }
+    match nalgebra::linalg::Schur::try_new(a, f64::EPSILON, 1000 * n.max(1)) {
+        Some(s) => s.complex_eigenvalues().iter().copied().collect(),
+        None => nan,
+    }
 }
 /// Diagonal balancing (Parlett–Reinsch, powers of 2): returns D⁻¹·A·D and the diagonal of D.
 pub(crate) fn balance(a: &DMatrix<f64>) -> (DMatrix<f64>, Vec<f64>) {
@@ -43,17 +57,22 @@ pub(crate) fn balance(a: &DMatrix<f64>) -> (DMatrix<f64>, Vec<f64>) {
                     r += b[(i, j)].abs();
                 }
             }
-            if c == 0.0 || r == 0.0 {
+            // a non-finite sum would double forever (inf / 2 = inf): leave such a row alone
+            if c == 0.0 || r == 0.0 || !c.is_finite() || !r.is_finite() {
                 continue;
             }
             let s0 = c + r;
             let mut f = 1.0;
-            while c < r / 2.0 {
+            // 2100 doublings span the f64 range: the bound only guards against rounding surprises
+            let mut k = 0;
+            while c < r / 2.0 && k < 2100 {
+                k += 1;
                 c *= 2.0;
                 r /= 2.0;
                 f *= 2.0;
             }
-            while c >= 2.0 * r {
+            while c >= 2.0 * r && k < 4200 {
+                k += 1;
                 c /= 2.0;
                 r *= 2.0;
                 f /= 2.0;

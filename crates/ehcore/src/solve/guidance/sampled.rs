@@ -76,13 +76,27 @@ pub fn sampled_loop_radius(
     o: &ServoOptions,
     t: f64,
 ) -> Option<f64> {
-    let m = sampled_loop_map(plant, model, g, o, t)?;
+    let m = drop_unused_states(sampled_loop_map(plant, model, g, o, t)?);
+    // a NaN eigenvalue (the analysis gave up) must not read as stable
     Some(
         balanced_eigenvalues(&m)
             .iter()
             .map(|l| l.norm())
-            .fold(0.0, f64::max),
+            .fold(0.0, |a, b| if b.is_nan() { f64::NAN } else { a.max(b) }),
     )
+}
+
+/// The map without the law's states that nothing reads (e.g. a PID's integral with ki = 0): such a
+/// state only accumulates, its eigenvalue 1 is no divergence of the loop.
+fn drop_unused_states(mut m: DMatrix<f64>) -> DMatrix<f64> {
+    loop {
+        let n = m.nrows();
+        let unused = (3..n).find(|&j| (0..n).all(|i| i == j || m[(i, j)] == 0.0));
+        match unused {
+            Some(j) => m = m.remove_row(j).remove_column(j),
+            None => return m,
+        }
+    }
 }
 
 /// Scan of [`largest_stable_period`]: from t·SCAN_FROM up to t, STEP apart.

@@ -73,7 +73,7 @@ pub fn hydraulic_frequency(p: &Plant) -> f64 {
 pub fn error_dynamics(model: &Model, g: &Gains) -> [Complex<f64>; 3] {
     let a = model.ap / model.m;
     let m = Matrix3::new(-g.k1, 1.0, 0.0, -1.0, -g.k2, a, 0.0, -a, -g.k3);
-    let e = m.complex_eigenvalues();
+    let e = super::eigen::eigenvalues(DMatrix::from_iterator(3, 3, m.iter().copied()));
     [e[0], e[1], e[2]]
 }
 

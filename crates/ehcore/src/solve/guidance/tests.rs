@@ -515,3 +515,20 @@ fn verdicts_and_messages() {
     let gd = servo_guidance(&c);
     assert!(gd.modes.iter().any(|m| m.name.starts_with("supply node")));
 }
+
+#[test]
+fn non_finite_matrices_end_with_nan_eigenvalues() {
+    // inf row sums once made balance() double forever; nalgebra's Schur iterates without a bound
+    for bad in [f64::INFINITY, f64::NAN, 1e300] {
+        let a = DMatrix::from_row_slice(
+            3,
+            3,
+            &[bad, 1.0, 0.0, -1.0, -bad, 1e300, 0.0, -1e-300, 5e-324],
+        );
+        let e = balanced_eigenvalues(&a);
+        assert_eq!(e.len(), 3);
+        if !bad.is_finite() {
+            assert!(e.iter().all(|l| l.re.is_nan()));
+        }
+    }
+}
