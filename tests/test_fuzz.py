@@ -6,8 +6,8 @@ Cases run in a worker process (restarted after a timeout), so a hang fails the t
 hanging pytest. Profiles: ``ci`` (default, about a minute) and ``long`` (10^4 cases, by hand:
 ``EHPY_FUZZ=long python -m pytest tests/test_fuzz.py``).
 
-Known bug classes of issue 17 are excluded where noted ("known:"), each with the bug it waits
-on; the targeted reproducers are in test_reliability.py. Delete an exclusion with its fix.
+The targeted reproducers of the bug classes issue 17 found are in test_reliability.py; none is
+excluded here any more.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import ehpy
 import pytest
-from hypothesis import HealthCheck, assume, event, given, reject, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 PKG = Path(ehpy.__file__).resolve().parent
@@ -215,15 +215,6 @@ INTS = {"controller.levant_order": [1, 2, 3, 0], "noise.seed": [0, 1, 2 ** 40, -
 EXTREME = [1e300, -1e300, 1.7e308, -1.7e308, 5e-324, -5e-324, 1e-300, 1e50, 1e-50]
 
 
-def is_extreme(v) -> bool:
-    return isinstance(v, float) and math.isfinite(v) and v != 0 and not 1e-40 <= abs(v) <= 1e40
-
-
-# known: issue 17 item 1, extreme magnitudes hang balance() in stiffness.rs with the GIL held.
-# Until that is fixed they are not generated (True below); the fix sets this to False.
-WAIT_ON_BALANCE_HANG = True
-
-
 def number_for(nominal: float):
     scale = nominal if nominal != 0 else 1.0
     parts = [
@@ -233,13 +224,8 @@ def number_for(nominal: float):
         st.floats(-3, 3).map(lambda e: -scale * 10 ** e),
         st.sampled_from([0.0, -0.0, 1, -1, math.nan, math.inf, -math.inf]),
     ]
-    if WAIT_ON_BALANCE_HANG:
-        # within 6 decades of the nominal value (plant.ctl = 1e40 with a control period, 54 decades
-        # off, hangs as well)
-        parts.append(st.floats(-6, 6).map(lambda e: scale * 10 ** e))
-    else:
-        parts += [st.sampled_from(EXTREME), st.floats(allow_nan=True, allow_infinity=True),
-                  st.floats(-60, 60).map(lambda e: scale * 10 ** e)]
+    parts += [st.floats(-6, 6).map(lambda e: scale * 10 ** e), st.sampled_from(EXTREME),
+              st.floats(allow_nan=True, allow_infinity=True), st.floats(-60, 60).map(lambda e: scale * 10 ** e)]
     return st.one_of(*parts)
 
 
@@ -313,19 +299,15 @@ def to_toml(model: str, flat: dict) -> str:
 # ---------------------------------------------------------------------------------------------
 # the property
 
-def known_exit_code_bug(rc: int, out: str) -> bool:
-    # known: issue 17 item 2, cli.cmd_simulate exits 0 for status 2 and 1 for status 1 (not 3)
-    return (rc == 0 and "status 2" in out) or (rc == 1 and "status 1" in out)
-
-
 def check_cli(ans: dict | None, what: str):
     assert ans is not None, f"no answer within the time limit: {what}"
     assert "traceback" not in ans, ans["traceback"] + "\n" + what
-    rc, out, err = ans["rc"], ans["out"], ans["err"]
+    rc, err = ans["rc"], ans["err"]
     event(f"exit {rc}")
     assert "Traceback" not in err, err + "\n" + what
-    if not known_exit_code_bug(rc, out):
-        assert rc in (0, 2, 3), (rc, err, what)
+    assert rc in (0, 2, 3), (rc, err, what)
+    if rc == 3:  # a valid run whose status is not 0 (a study: failed runs) says so on one line
+        assert len([ln for ln in err.splitlines() if ln.startswith("ehpy: ")]) >= 1, (err, what)
     if rc == 2:
         assert len([ln for ln in err.splitlines() if ln.startswith("ehpy: error:")]) == 1, (err, what)
 
@@ -341,16 +323,8 @@ def check_result(ans: dict, what: str):
         return
     assert ans["status"] in (0, 1, 2), (ans, what)
     if ans["status"] == 0:
-        if ans["t_end"] <= ans["t_skip"]:
-            reject()  # known: issue 17 item 2, t_end <= t_skip gives NaN metrics under status 0
+        assert ans["t_end"] > ans["t_skip"], (ans, what)
         assert metrics_nan(ans["metrics"]) == [], (ans, what)
-
-
-def _no_extremes(flat: dict) -> bool:
-    if not WAIT_ON_BALANCE_HANG:
-        return True
-    # known: issue 17 item 1, extreme magnitudes hang balance() in stiffness.rs (GIL held)
-    return not any(is_extreme(v) or (isinstance(v, list) and any(is_extreme(x) for x in v)) for v in flat.values())
 
 
 @FUZZ
@@ -358,7 +332,6 @@ def _no_extremes(flat: dict) -> bool:
        garbage=st.sampled_from(["", "", "", "[plant]\nmm = 1\n", "this is not toml\n", "[sim]\nt_end = 1\n"]))
 def test_fuzz_scenario_files(worker, model, sim, ch, garbage):
     flat = {**sim, **ch}
-    assume(_no_extremes(flat))
     text = to_toml(model, flat) + garbage
     check_cli(worker.ask({"op": "file", "text": text}, CASE_LIMIT), text)
 
@@ -366,7 +339,6 @@ def test_fuzz_scenario_files(worker, model, sim, ch, garbage):
 @FUZZ
 @given(ch=changes(max_keys=4), extra=sim_section())
 def test_fuzz_replace(worker, ch, extra):
-    assume(_no_extremes(ch))
     ch = {**{k: v for k, v in extra.items() if k not in ("sim.dt", "sim.force")}, "sim.force": True, **ch}
     ans = worker.ask({"op": "replace", "base": "paper", "changes": ch}, CASE_LIMIT)
     assert ans is not None, f"no answer within the time limit: {ch}"
@@ -397,7 +369,6 @@ def batch_case(draw):
 @given(case=batch_case())
 def test_fuzz_batch_overrides(worker, case):
     base, ov = case
-    assume(all(_no_extremes({k: x}) for k, v in ov.items() for x in v))
     ans = worker.ask({"op": "batch", "base": base, "overrides": ov}, CASE_LIMIT)
     assert ans is not None, f"no answer within the time limit: {base} {ov}"
     assert "traceback" not in ans, ans["traceback"] + f"\n{base} {ov}"
@@ -411,25 +382,21 @@ def test_fuzz_batch_overrides(worker, case):
         if row["status"] == 3:
             assert row["invalid"], what
             continue
-        if not row["valid"]:
-            continue  # known: issue 17 item 3, simulate_batch runs values that replace() refuses
+        assert row["valid"], what  # a run replace() refuses has status 3
         assert row["status"] in (0, 1, 2), what
         if row["status"] == 0:
-            nan_t_skip = [x for x in ov.get("sim.t_skip", []) if x >= ans["t_end"]]
-            if nan_t_skip:
-                continue  # known: issue 17 item 2, t_skip past t_end gives NaN under status 0
             assert metrics_nan(row["metrics"]) == [], (row, what)
         checked += 1
 
 
-# known: issue 17 item 4, controller.levant_order and sim.save_every cannot be varied (batch.rs probes
-# a key with 0.0): add them here with that fix
 STUDY_KEYS = ["plant.m", "plant.beta_e", "plant.ctl", "controller.k1", "controller.l0", "disturbance.amplitude",
-              "noise.position_std", "sim.t_skip", "reference.frequency"]
+              "noise.position_std", "sim.t_skip", "reference.frequency", "controller.levant_order", "sim.save_every"]
 
 
 @st.composite
 def vary_spec(draw, key):
+    if key in INTS:  # integer keys: a choice of integers, some of them refused
+        return {"dist": "choice", "values": draw(st.lists(st.sampled_from(INTS[key]), min_size=1, max_size=3))}
     nominal = NOMINAL.get(key, 0.01 if key == "sim.t_skip" else 1.0)
     kind = draw(st.sampled_from(["sane", "sane", "sane", "uniform", "rel", "loguniform", "normal", "choice", "bogus"]))
     num = number_for(nominal).filter(lambda x: isinstance(x, (int, float)) and not isinstance(x, bool))
@@ -470,25 +437,19 @@ def study_text(draw):
         lines.append('"sim.t_skip" = 0.01')
     lines.append("[vary]")
     lines += [f'"{k}" = {inline(v)}' for k, v in vary.items()]
-    # known: issue 17 item 5, a study whose runs all fail crashes in the scatter plot: plots on with that fix
-    lines += ["[output]", "envelope = 0", "plots = false"]
+    lines += ["[output]", "envelope = 0", f"plots = {draw(st.sampled_from(['false', 'false', 'true']))}"]
     return "\n".join(lines) + "\n", vary
 
 
 @STUDY_FUZZ
 @given(case=study_text())
 def test_fuzz_study_files(worker, case):
-    text, vary = case
-    # known: issue 17 item 1, extreme magnitudes hang balance()
-    assume(all(_no_extremes({k: x}) for v in vary.values() for k, x in v.items() if k != "values")
-           and all(_no_extremes({"v": x}) for v in vary.values() for x in v.get("values", [])))
+    text, _vary = case
     ans = worker.ask({"op": "study", "text": text}, STUDY_LIMIT)
     check_cli(ans, text)
     if ans["rc"] in (0, 3) and "nan_under_0" in ans:
-        if "sim.t_skip" in vary:
-            reject()  # known: issue 17 item 2, a study varying t_skip past t_end gives NaN under status 0
         assert ans["nan_under_0"] == 0, text
-    # known: issue 17 item 2, a study with failed runs exits 0 instead of 3: not asserted yet
+        assert (ans["rc"] == 3) == (ans["failed"] > 0), (ans, text)
 
 
 def test_worker_reports_a_hang_as_no_answer():
