@@ -363,7 +363,7 @@ def test_a_missing_dependency_keeps_the_subcommand_and_says_what_to_install(monk
             raise ModuleNotFoundError("No module named 'cma'", name="cma")
         return real(mod)
     monkeypatch.setattr(cli, "_load", load)
-    assert cli.main(["tune", "tune", "--out", "x"]) == 1
+    assert cli.main(["tune", "tune", "--out", "x"]) == 2  # what to install, not a bug
     err = capsys.readouterr().err
     assert "invalid choice" not in err and "ehpy tune needs the Python package 'cma'" in err
     assert "pip install cma" in err

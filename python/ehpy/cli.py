@@ -208,7 +208,7 @@ def _unavailable(name: str, missing: str):  # type: ignore[no-untyped-def]
     def run(args: argparse.Namespace) -> int:
         print(f"ehpy: error: ehpy {name} needs the Python package {missing!r}, which is not installed: "
               f"pip install {_PIP.get(missing, missing)}", file=sys.stderr)
-        return EXIT_FAILED
+        return EXIT_BAD_INPUT
     return run
 
 
