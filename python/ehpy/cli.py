@@ -44,6 +44,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     for k, v in r.metrics.items():
         print(f"  {k:20s} {v:.6g}")
     if args.out:
+        _remove_stale_temporaries(args.out)
         r.save(args.out)
         print(f"wrote {args.out}")
     if args.plot:
@@ -57,6 +58,17 @@ def not_ok(status: int, text: str, t_stop: float | None) -> int:
     at = f", t_stop = {t_stop:.6g} s" if t_stop is not None else ""
     print(f"ehpy: status {status} ({text}){at}", file=sys.stderr)
     return EXIT_NOT_OK
+
+
+def _remove_stale_temporaries(path: str | os.PathLike[str]) -> None:
+    """Removes what an earlier write of this file left when killed (kill -9): its atomic-write
+    temporaries ``.NAME.XXXX.ext`` beside it."""
+    p = Path(path)
+    for f in p.parent.glob(f".{p.name}.*{p.suffix}"):
+        try:
+            f.unlink()
+        except OSError:
+            pass
 
 
 def check_out_file(opt: str, path: str | os.PathLike[str]) -> None:
