@@ -1,7 +1,7 @@
 """The guidance's sampled-loop verdicts against forced runs (issue 17 item 4): for PID with and
 without I and D, and backstepping with and without the DOBs, at periods around the largest stable
 period the guidance finds, the verdict "stable" (spectral radius of the one-period map < 1) holds
-exactly when the run, forced past the guidance, keeps tracking like the continuous loop."""
+exactly when the run, forced past the guidance, stays bounded."""
 
 from __future__ import annotations
 
@@ -34,10 +34,10 @@ def _on_grid(t: float) -> float:
 
 def _periods(sc) -> list[float]:
     g = guidance.check(sc.replace(**{"sim.control_period": SCAN_UP_TO}))
-    rho, safe = g.sampled_loop
-    if rho < 1:
+    safe = g.sampled_loop[1]
+    if safe is not None and safe >= SCAN_UP_TO:
         return list(NO_LIMIT)
-    assert safe is not None and safe < SCAN_UP_TO
+    assert safe is not None
     return [_on_grid(f * safe) for f in FACTORS]
 
 
@@ -48,21 +48,31 @@ CASES = [(name, f) for name in CONTROLLERS for f in range(len(FACTORS))]
 def continuous():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return {n: ehpy.simulate(BASE.replace(**c)).metrics["max_abs_e"] for n, c in CONTROLLERS.items()}
+        return {n: ehpy.simulate(BASE.replace(**c)).metrics for n, c in CONTROLLERS.items()}
 
 
 @pytest.mark.parametrize("name,which", CASES, ids=[f"{n}-{w}" for n, w in CASES])
 def test_sampled_verdict_matches_a_forced_run(name, which, continuous):
     sc = BASE.replace(**CONTROLLERS[name])
-    periods = _periods(sc)
-    t = periods[which]
+    t = _periods(sc)[which]
     at = sc.replace(**{"sim.control_period": t})
     rho = guidance.check(at).sampled_loop[0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = ehpy.simulate(at)
-    # tracking: a finite run in range whose error stays near the continuous loop's (0.1 mm slack for
-    # the loops whose continuous error is micrometres)
-    e = r.metrics["max_abs_e"]
-    tracks = r.status == 0 and bool(np.isfinite(e)) and e < 1.5 * continuous[name] + 1e-4
-    assert (rho < 1) == tracks, (name, t, rho, r.status, e, continuous[name])
+    # bounded: finite and in range, with the law's effort that of the continuous loop; a diverging
+    # sampled loop either blows up (status 1 / 2) or is held only by the valve and the pressure
+    # range, at 3 to 80 times the continuous rms u (a coarse but stable period stays within 1 %)
+    u = r.metrics["rms_u"]
+    bounded = r.status == 0 and bool(np.isfinite(u)) and u < 2.0 * continuous[name]["rms_u"]
+    assert (rho < 1) == bounded, (name, t, rho, r.status, u, continuous[name]["rms_u"])
+
+
+def test_the_table_crosses_the_limit():
+    # the table is only worth something when both verdicts occur for each loop with a limit
+    for name, c in CONTROLLERS.items():
+        sc = BASE.replace(**c)
+        periods = _periods(sc)
+        rhos = [guidance.check(sc.replace(**{"sim.control_period": t})).sampled_loop[0] for t in periods]
+        if periods != list(NO_LIMIT):
+            assert min(rhos) < 1 < max(rhos), (name, periods, rhos)
