@@ -112,9 +112,9 @@ def test_reset_is_called_before_each_run_and_state_is_fresh():
             return 0.0
 
     law = Law()
-    ehpy.simulate(paper(**{"sim.t_end": 0.01}), controller=law)
-    ehpy.simulate_batch(paper(**{"sim.t_end": 0.01}), {"plant.m": np.ones(5) * 10}, controller=law)
-    ehpy.simulate(paper(**{"sim.t_end": 0.01}), controller=law)
+    ehpy.simulate(paper(**{"sim.t_end": 0.01, "sim.t_skip": 0.0}), controller=law)
+    ehpy.simulate_batch(paper(**{"sim.t_end": 0.01, "sim.t_skip": 0.0}), {"plant.m": np.ones(5) * 10}, controller=law)
+    ehpy.simulate(paper(**{"sim.t_end": 0.01, "sim.t_skip": 0.0}), controller=law)
     assert seen == [1, 5, 1]
 
 
@@ -125,14 +125,14 @@ def test_meas_and_ref_are_what_the_scenario_offers():
         got.update(meas=dict(meas), ref=dict(ref))
         return 0.0
 
-    ehpy.simulate(paper(**{"sim.t_end": 0.001}), controller=law)
+    ehpy.simulate(paper(**{"sim.t_end": 0.001, "sim.t_skip": 0.0}), controller=law)
     assert set(got["meas"]) == {"y", "x3", "ps", "v_hat", "d_hat"}
     assert set(got["ref"]) == {"yd", "yd_dot", "yd_ddot", "yd_dddot"}
     assert got["meas"]["ps"] == 12e6
-    ehpy.simulate(paper(**{"sim.t_end": 0.001, "controller.kind": "pid", "controller.velocity": "measured",
+    ehpy.simulate(paper(**{"sim.t_end": 0.001, "sim.t_skip": 0.0, "controller.kind": "pid", "controller.velocity": "measured",
                            "plant.valve_tau": 1e-3}), controller=law)
     assert set(got["meas"]) == {"y", "x3", "ps", "xv", "v"}
-    ehpy.simulate(paper(**{"sim.t_end": 0.001, "controller.l3": 100.0}), controller=law)
+    ehpy.simulate(paper(**{"sim.t_end": 0.001, "sim.t_skip": 0.0, "controller.l3": 100.0}), controller=law)
     assert "d3_hat" in got["meas"]
     # in a batch the fields are (N,) arrays; the sine reference at t = 0.001 s
     shapes = {}
@@ -143,10 +143,10 @@ def test_meas_and_ref_are_what_the_scenario_offers():
         state["t"] = t
         return np.zeros(3)
 
-    ehpy.simulate_batch(paper(**{"sim.t_end": 0.001}), {"plant.m": np.ones(3) * 10}, controller=vec)
+    ehpy.simulate_batch(paper(**{"sim.t_end": 0.001, "sim.t_skip": 0.0}), {"plant.m": np.ones(3) * 10}, controller=vec)
     assert set(shapes.values()) == {(3,)}
     # a spool lag in one run of a batch offers xv to the law (0 for the runs without one)
-    ehpy.simulate_batch(paper(**{"sim.t_end": 0.001}), {"plant.valve_tau": np.array([0.0, 1e-3, 0.0])},
+    ehpy.simulate_batch(paper(**{"sim.t_end": 0.001, "sim.t_skip": 0.0}), {"plant.valve_tau": np.array([0.0, 1e-3, 0.0])},
                         controller=vec)
     assert "xv" in shapes
 
@@ -158,7 +158,7 @@ def test_extra_signals_are_recorded():
         state["record"] = True
         return law(t, meas, ref, state)
 
-    r = ehpy.simulate(paper(**{"sim.t_end": 0.05}), controller=rec)
+    r = ehpy.simulate(paper(**{"sim.t_end": 0.05, "sim.t_skip": 0.0}), controller=rec)
     ls = r.law_signals
     np.testing.assert_allclose(ls["t"], np.arange(len(ls["t"])) * TC, atol=1e-15)
     assert len(ls["t"]) == 501  # samples at 0 .. t_end (u at t_end is recorded, as the built-in law records it)
