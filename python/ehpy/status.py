@@ -1,21 +1,21 @@
-"""Run status codes, their short names (table columns) and texts: the one Python list of them.
+"""Run status codes, their short names (table columns) and texts, read from the Rust core.
 
 Every run reports a status: 0 ok, 1 a non-finite state, 2 the model's physical range left (the
 servo's pressures; a circuit's chamber volume), 3 invalid parameters, 4 cancelled. Code 2 means
 a different thing per model, so each model carries its own table (``Model.statuses``); the other
 modules (results, batch tables, study summaries, metric docs) read names and texts from here.
-When the core exports its status table, :data:`SERVO` and :data:`CIRCUIT` are the place to
-build from it.
+The core's ``Status`` enum is the one list (``_core.STATUS``: model, code, name, text); nothing
+here re-lists a code's name or text (docs/status.md).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ._core import STATUS as _CORE_STATUS
+
 __all__ = ["CANCELLED", "CIRCUIT", "INVALID", "NON_FINITE", "OK", "OUT_OF_RANGE", "SERVO", "Status",
            "StatusTable"]
-
-OK, NON_FINITE, OUT_OF_RANGE, INVALID, CANCELLED = 0, 1, 2, 3, 4
 
 
 @dataclass(frozen=True)
@@ -44,8 +44,20 @@ class StatusTable:
         return ", ".join(f"{c} {s.text}" for c, s in sorted(self.by_code.items()))
 
 
-_COMMON = (Status(OK, "ok", "ok"), Status(NON_FINITE, "non-finite", "non-finite state"),
-           Status(INVALID, "invalid", "invalid parameters"), Status(CANCELLED, "cancelled", "cancelled"))
+def _table(model: str) -> StatusTable:
+    return StatusTable(*(Status(code, name, text) for m, code, name, text in _CORE_STATUS if m == model))
 
-SERVO = StatusTable(*_COMMON, Status(OUT_OF_RANGE, "pressure range", "pressure left the physical range"))
-CIRCUIT = StatusTable(*_COMMON, Status(OUT_OF_RANGE, "chamber volume 0", "a chamber volume reached 0"))
+
+SERVO = _table("servo")
+CIRCUIT = _table("circuit")
+
+
+def _code(name: str) -> int:
+    # the codes every model shares, by the core's name
+    (code,) = {c for _, c, n, _ in _CORE_STATUS if n == name}
+    return code
+
+
+OK, NON_FINITE, INVALID, CANCELLED = (_code(n) for n in ("ok", "non_finite", "invalid", "cancelled"))
+# the model's physical range left: one code, a meaning per model
+OUT_OF_RANGE = _code("pressure_range")

@@ -39,6 +39,7 @@ from .._core import (
     CIRCUIT_ROD_SIGNALS,
     CIRCUIT_SCALAR_SIGNALS,
     circuit_guidance,
+    circuit_metric_names,
     simulate_circuit,
     simulate_circuit_batch,
 )
@@ -382,14 +383,8 @@ def nominal(resolved: Mapping[str, Any], key: str) -> float:
 
 
 def metric_names(resolved: Mapping[str, Any]) -> list[str]:
-    """The metric names of a run, in the core's order (ehcore::circuit::metric_names)."""
-    names = ["status", "t_stop", "max_p1", "min_p1", "mean_p1", "final_p1", "max_loop_residual",
-             "max_newton_iterations"]
-    for i in range(1, len(resolved["cylinder"]) + 1):
-        names += [f"{f}_{i}" for f in ("max_p3", "final_p3", "max_x", "final_x", "max_abs_v")]
-    if "rod" in resolved:
-        names += ["max_z", "min_z", "final_z", "max_abs_theta", "final_theta"]
-    return names
+    """The metric names of a run, in the core's order (the core's own list)."""
+    return list(circuit_metric_names(len(resolved["cylinder"]), "rod" in resolved))
 
 
 def signal_names(resolved: Mapping[str, Any]) -> list[str]:

@@ -22,7 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .._core import SERVO_METRICS as _CORE_METRICS
-from .._core import SERVO_NUMERIC_KEYS, servo_guidance, simulate_servo_batch, validate_servo
+from .._core import SERVO_NUMERIC_KEYS, servo_guidance, servo_schema, simulate_servo_batch, validate_servo
 from .._core import SERVO_SIGNALS as _CORE_SIGNALS
 from ..errors import ScenarioError
 from ..result import BatchResult, Result
@@ -45,51 +45,84 @@ def both_keys(key: str) -> tuple[str, str] | None:
         return f"plant.{key[len(BOTH):]}", f"controller.model.{key[len(BOTH):]}"
     return None
 
-PLANT_MODEL = {
-    "m": Num(10.0, gt=0), "k": Num(50.0, ge=0), "b": Num(1000.0, ge=0), "ap": Num(4.812e-4, gt=0),
-    "beta_e": Num(1.8e9, gt=0), "vt": Num(6.2e-5, gt=0), "ctl": Num(2.48815e-14, ge=0),
-    "w": Num(5.2e-3, gt=0), "rho": Num(840.0, gt=0), "cd": Num(0.6, gt=0), "kv": Num(1.33e-5, gt=0),
-    "ps": Num(12e6, gt=0),
+# A numeric key's default and bounds come from the core (``_core.servo_schema()``, the bounds its
+# own checks enforce); CORE in a schema below marks such a key, and every core key the tables
+# leave out is added at the end of its section, so a key added in the core needs no Python line.
+CORE: Any = object()
+CORE_SCHEMA: dict[str, tuple[Any, ...]] = {row[0]: row for row in servo_schema()}
+# Where the front refuses more than the core (an earlier, clearer error on a value the model
+# cannot mean): a tighter lower bound, never a looser one (tests/test_core_exports.py checks).
+FRONT_BOUNDS: dict[str, dict[str, float]] = {
+    "plant.w": {"gt": 0}, "plant.cd": {"gt": 0}, "plant.kv": {"gt": 0},
+    "controller.model.k": {"ge": 0}, "controller.model.b": {"ge": 0}, "controller.model.ctl": {"ge": 0},
+    "controller.kaw": {"ge": 0}, "reference.frequency": {"ge": 0}, "reference.t0": {"ge": 0},
+    **{f"{s}.{k}": {"ge": 0} for s in ("disturbance", "flow_disturbance") for k in ("frequency", "step_time")},
+    "pump.q_scale": {"ge": 0},
 }
 
-SIGNAL = {"offset": Num(0.0), "amplitude": Num(0.0), "frequency": Num(1.0, ge=0), "phase": Num(0.0),
-          "step": Num(0.0), "step_time": Num(0.0, ge=0)}
 
-SERVO_SCHEMA: dict[str, Any] = {
+def core_num(key: str) -> Num:
+    """The schema entry of a core numeric key: its default and bound from the core."""
+    _, default, lower, inclusive, upper, kind = CORE_SCHEMA[key]
+    integer = kind == "int"
+    if integer and math.isfinite(upper):  # a small closed range reads as its choices
+        return Num(int(default), integer=True, choices=tuple(range(int(lower), int(upper) + 1)))
+    bound = FRONT_BOUNDS.get(key) or ({} if lower == -math.inf else {"ge" if inclusive else "gt": lower})
+    return Num(int(default) if integer else default, integer=integer, inf=default == math.inf, **bound)
+
+
+def _with_core(schema: dict[str, Any]) -> dict[str, Any]:
+    for key in CORE_SCHEMA:
+        if _X0.fullmatch(key):  # the front's plant.x0 vector
+            continue
+        *path, leaf = key.split(".")
+        d = schema
+        for p in path:
+            d = d.setdefault(p, {})
+        if d.get(leaf, CORE) is CORE:
+            d[leaf] = core_num(key)
+    schema["plant"]["x0"] = Vec([CORE_SCHEMA[f"plant.x0_{i}"][1] for i in (1, 2, 3)])
+    return schema
+
+
+# the plant keys the controller's model shares (defaulting to the plant's values)
+PLANT_MODEL = dict.fromkeys(("m", "k", "b", "ap", "beta_e", "vt", "ctl", "w", "rho", "cd", "kv", "ps"), CORE)
+
+SIGNAL = dict.fromkeys(("offset", "amplitude", "frequency", "phase", "step", "step_time"), CORE)
+
+SERVO_SCHEMA: dict[str, Any] = _with_core({
     "model": Text("servo", ("servo", "pump-fed")),
     "sim": {
-        "t_end": Num(2.0, gt=0), "dt": Num(1e-5, gt=0),
+        "t_end": CORE, "dt": CORE,
         "method": Text("rk4", ("euler", "rk4", "implicit")),
-        "save_every": Num(10, gt=0, integer=True), "control_period": Num(0.0, ge=0),
-        "t_skip": Num(0.5, ge=0),
+        "save_every": CORE, "control_period": CORE,
+        "t_skip": CORE,
         # run even when the step-size guidance (ehpy.guidance) finds dt unstable
         "force": Bool(False),
     },
-    "plant": {**PLANT_MODEL, "u_max": Num(math.inf, gt=0, inf=True), "valve_tau": Num(0.0, ge=0),
-              "x0": Vec([0.0, 0.0, 0.0])},
+    "plant": {**PLANT_MODEL, "u_max": CORE, "valve_tau": CORE, "x0": CORE},
     "controller": {
         "kind": Text("backstepping-dob", ("backstepping-dob", "backstepping", "pid", "none")),
-        "k1": Num(350.0, ge=0), "k2": Num(1700.0, ge=0), "k3": Num(130.0, ge=0), "l0": Num(1490.0, ge=0),
-        "l3": Num(0.0, ge=0), "velocity": Text("levant", ("levant", "measured")),
-        "levant_order": Num(1, integer=True, choices=(1, 2)), "levant_l": Num(50.0, gt=0),
-        "eps": Num(1e-3, gt=0), "supply": Text("nominal", ("nominal", "measured")),
-        "kp": Num(5000.0), "ki": Num(2e5), "kd": Num(0.0), "tf": Num(1e-3, gt=0), "kaw": Num(1.0, ge=0),
+        "k1": CORE, "k2": CORE, "k3": CORE, "l0": CORE,
+        "l3": CORE, "velocity": Text("levant", ("levant", "measured")),
+        "levant_order": CORE, "levant_l": CORE,
+        "eps": CORE, "supply": Text("nominal", ("nominal", "measured")),
+        "kp": CORE, "ki": CORE, "kd": CORE, "tf": CORE, "kaw": CORE,
         "u": Tbl("u", {"t": [0.0], "u": [0.0]}),
         "model": dict(PLANT_MODEL),
     },
     "reference": {
         "kind": Text("sine", ("sine", "smooth-step", "constant", "filtered")),
-        "amplitude": Num(0.02), "frequency": Num(0.5, ge=0), "offset": Num(0.0), "phase": Num(0.0),
-        "from": Num(0.0), "to": Num(0.01), "t0": Num(0.0, ge=0), "duration": Num(0.5, gt=0),
-        "value": Num(0.0), "omega": Num(50.0, gt=0), "table": Tbl("y", {"t": [0.0], "y": [0.0]}),
+        "amplitude": CORE, "frequency": CORE, "offset": CORE, "phase": CORE,
+        "from": CORE, "to": CORE, "t0": CORE, "duration": CORE,
+        "value": CORE, "omega": CORE, "table": Tbl("y", {"t": [0.0], "y": [0.0]}),
     },
-    "disturbance": {**SIGNAL, "offset": Num(200.0), "amplitude": Num(100.0)},
+    "disturbance": dict(SIGNAL),
     "flow_disturbance": dict(SIGNAL),
-    "noise": {"position_std": Num(0.0, ge=0), "position_bound": Num(0.0, ge=0),
-              "seed": Num(0, ge=0, integer=True)},
-    "pump": {"c2": Num(1e-3 / 12e6, gt=0), "vs": Num(1e-3, ge=0), "beta": Num(1.8e9, gt=0),
-             "q_scale": Num(1.0, ge=0), "flow": Tbl("q", {"t": [0.0], "q": [1e-3]})},
-}
+    "noise": {"position_std": CORE, "position_bound": CORE, "seed": CORE},
+    "pump": {"c2": CORE, "vs": CORE, "beta": CORE, "q_scale": CORE, "flow": Tbl("q", {"t": [0.0], "q": [1e-3]})},
+})
+PLANT_MODEL = {k: SERVO_SCHEMA["plant"][k] for k in PLANT_MODEL}
 
 # keys that only Python reads (never sent to the Rust core)
 PYTHON_KEYS = ("sim.force",)
@@ -220,7 +253,7 @@ class ServoModel(Model):
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         key = (both_keys(key) or (key,))[0]
         if _X0.fullmatch(key):
-            return Num(0.0)
+            return core_num(key)
         d: Any = SERVO_SCHEMA
         for p in key.split("."):
             if not isinstance(d, dict) or p not in d:
