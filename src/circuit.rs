@@ -2,115 +2,38 @@
 //! in, numpy arrays out, the GIL released while Rust runs.
 
 use ehcore::batch::circuit::run_circuit_batch;
-use ehcore::common::table::Table;
-use ehcore::config::{Method, Sim};
 use ehcore::model::circuit::{
-    guidance, metric_names, simulate, CircuitConfig, Cylinder, Rod, CYLINDER_SIGNALS, ROD_SIGNALS,
-    SCALAR_SIGNALS, STATUS_CANCELLED, STATUS_INVALID,
+    guidance, metric_names, simulate, CircuitConfig, CYLINDER_SIGNALS, ROD_SIGNALS, SCALAR_SIGNALS,
+    STATUS_CANCELLED, STATUS_INVALID,
 };
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2};
-use pyo3::conversion::FromPyObjectOwned;
 use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-fn num(d: &Bound<'_, PyDict>, what: &str, key: &str) -> PyResult<f64> {
-    match d.get_item(key)? {
-        Some(v) => v
-            .extract::<f64>()
-            .map_err(|_| PyValueError::new_err(format!("{what}.{key}: must be a number"))),
-        None => Err(PyValueError::new_err(format!("{what}: missing key {key}"))),
-    }
+/// The run configuration of flat dotted keys (ehcore::model::circuit::keys; the servo's
+/// convention): numbers, texts and tables as `ehpy.models.circuit.core_args` builds them.
+fn circuit_config(
+    numbers: &Bound<'_, PyDict>,
+    texts: &Bound<'_, PyDict>,
+    tables: &Bound<'_, PyDict>,
+) -> PyResult<CircuitConfig> {
+    let (n, s, t) = crate::convert::flat_config(numbers, texts, tables)?;
+    CircuitConfig::from_keys(&n, &s, &t).map_err(PyValueError::new_err)
 }
 
-fn table(what: &str, tv: (Vec<f64>, Vec<f64>)) -> PyResult<Table> {
-    Table::new(tv.0, tv.1).map_err(|e| PyValueError::new_err(format!("{what}: {e}")))
-}
-
-fn item<'py, T: FromPyObjectOwned<'py>>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<T> {
-    match d.get_item(key)? {
-        Some(v) => v
-            .extract()
-            .map_err(|_| PyValueError::new_err(format!("circuit configuration {key}: wrong type"))),
-        None => Err(PyValueError::new_err(format!(
-            "circuit configuration: missing key {key}"
-        ))),
-    }
-}
-
-/// The run configuration from the dict `ehpy.circuit.core_args` builds: t_end, dt, method,
-/// save_every, t_skip, c2, flow = (t, q), cylinders (one dict each: k, ac, v30, beta, cd, rho,
-/// c1, p3_0, area = (t, a)) and rod (m, inertia, length, g) or None.
-fn circuit_config(config: &Bound<'_, PyDict>) -> PyResult<CircuitConfig> {
-    let method: String = item(config, "method")?;
-    let cylinders: Vec<Bound<'_, PyDict>> = item(config, "cylinders")?;
-    let rod: Option<Bound<'_, PyDict>> = item(config, "rod")?;
-    let rod = rod.as_ref();
-    let flow: (Vec<f64>, Vec<f64>) = item(config, "flow")?;
-    let method = match method.as_str() {
-        "euler" => Method::Euler,
-        "rk4" => Method::Rk4,
-        "implicit" => Method::Implicit,
-        _ => {
-            return Err(PyValueError::new_err(format!(
-                "sim.method = {method:?}: must be \"euler\", \"rk4\" or \"implicit\""
-            )))
-        }
-    };
-    let mut cyls = Vec::with_capacity(cylinders.len());
-    for (i, d) in cylinders.iter().enumerate() {
-        let what = format!("cylinder[{}]", i + 1);
-        let area = match d.get_item("area")? {
-            Some(v) => table(&format!("{what}.area"), v.extract()?)?,
-            None => return Err(PyValueError::new_err(format!("{what}: missing key area"))),
-        };
-        cyls.push(Cylinder {
-            k: num(d, &what, "k")?,
-            ac: num(d, &what, "ac")?,
-            v30: num(d, &what, "v30")?,
-            beta: num(d, &what, "beta")?,
-            cd: num(d, &what, "cd")?,
-            rho: num(d, &what, "rho")?,
-            c1: num(d, &what, "c1")?,
-            p3_0: num(d, &what, "p3_0")?,
-            area,
-        });
-    }
-    let rod = match rod {
-        Some(r) => Some(Rod {
-            m: num(r, "rod", "m")?,
-            inertia: num(r, "rod", "inertia")?,
-            length: num(r, "rod", "length")?,
-            g: num(r, "rod", "g")?,
-        }),
-        None => None,
-    };
-    Ok(CircuitConfig {
-        c2: item(config, "c2")?,
-        flow: table("pump.flow", flow)?,
-        cylinders: cyls,
-        rod,
-        sim: Sim {
-            t_end: item(config, "t_end")?,
-            dt: item(config, "dt")?,
-            method,
-            save_every: item(config, "save_every")?,
-            control_period: 0.0,
-            t_skip: item(config, "t_skip")?,
-        },
-    })
-}
-
-/// Runs one circuit (docs/model.md) of the configuration dict of [`circuit_config`]. Returns t, q_pump, p1 (T,), p2, p3, x, v, q, area (T × cylinders), with a rod z, z_dot,
+/// Runs one circuit (docs/model.md) of the configuration of [`circuit_config`]. Returns t, q_pump, p1 (T,), p2, p3, x, v, q, area (T × cylinders), with a rod z, z_dot,
 /// theta, theta_dot (T,), and metrics (dict), status, t_stop. Raises ValueError when the
 /// configuration is invalid and KeyboardInterrupt on Ctrl-C.
 #[pyfunction]
 fn simulate_circuit<'py>(
     py: Python<'py>,
-    config: &Bound<'py, PyDict>,
+    numbers: &Bound<'py, PyDict>,
+    texts: &Bound<'py, PyDict>,
+    tables: &Bound<'py, PyDict>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let cfg = circuit_config(config)?;
+    let cfg = circuit_config(numbers, texts, tables)?;
     cfg.validate().map_err(PyValueError::new_err)?;
     // a circuit step costs about ten servo steps per cylinder (the loop's Newton solve)
     let weight = 10.0 * cfg.cylinders.len() as f64;
@@ -146,14 +69,15 @@ fn simulate_circuit<'py>(
 }
 
 /// Step-size guidance for a circuit (ehcore::model::circuit::guidance: the worst-case modes against
-/// the method at dt) of the configuration dict of `simulate_circuit`; the dict of
-/// `servo_guidance`.
+/// the method at dt) of the configuration of `simulate_circuit`; the dict of `servo_guidance`.
 #[pyfunction]
 fn circuit_guidance<'py>(
     py: Python<'py>,
-    config: &Bound<'py, PyDict>,
+    numbers: &Bound<'py, PyDict>,
+    texts: &Bound<'py, PyDict>,
+    tables: &Bound<'py, PyDict>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let cfg = circuit_config(config)?;
+    let cfg = circuit_config(numbers, texts, tables)?;
     cfg.validate().map_err(PyValueError::new_err)?;
     crate::convert::guidance_dict(py, &guidance(&cfg))
 }
@@ -167,17 +91,20 @@ fn circuit_guidance<'py>(
 /// × T, None without a rod). Raises ValueError for an unknown key or a shape mismatch and
 /// KeyboardInterrupt on Ctrl-C.
 #[pyfunction]
-#[pyo3(signature = (config, keys, values, keep=false, threads=None, progress=None))]
+#[pyo3(signature = (numbers, texts, tables, keys, values, keep=false, threads=None, progress=None))]
+#[allow(clippy::too_many_arguments)]
 fn simulate_circuit_batch<'py>(
     py: Python<'py>,
-    config: &Bound<'py, PyDict>,
+    numbers: &Bound<'py, PyDict>,
+    texts: &Bound<'py, PyDict>,
+    tables: &Bound<'py, PyDict>,
     keys: Vec<String>,
     values: PyReadonlyArray2<'py, f64>,
     keep: bool,
     threads: Option<usize>,
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let base = circuit_config(config)?;
+    let base = circuit_config(numbers, texts, tables)?;
     let (n, vals) = crate::convert::batch_values(&values, keys.len())?;
     let pool = crate::threads::pool(threads)?;
     let progress: Option<Py<PyAny>> = progress.map(|p| p.unbind());

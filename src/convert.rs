@@ -1,12 +1,51 @@
-//! Conversions between Python objects and ehcore's types: batch overrides in, guidance and
-//! statuses out.
+//! Conversions between Python objects and ehcore's types: configurations and batch overrides
+//! in, guidance and statuses out.
 
+use ehcore::common::table::Table;
 use ehcore::config::Method;
 use ehcore::solve::guidance::{Guidance, ModeKind, Verdict};
 use numpy::PyReadonlyArray2;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
+
+/// A configuration in the one convention of both models: three dicts of flat dotted keys,
+/// numbers {key: float}, texts {key: str} and tables {key: (t, values)}, as key-value lists.
+pub(crate) type FlatConfig = (
+    Vec<(String, f64)>,
+    Vec<(String, String)>,
+    Vec<(String, Table)>,
+);
+
+pub(crate) fn flat_config(
+    numbers: &Bound<'_, PyDict>,
+    texts: &Bound<'_, PyDict>,
+    tables: &Bound<'_, PyDict>,
+) -> PyResult<FlatConfig> {
+    let wrong = |k: &str, what: &str| PyValueError::new_err(format!("{k}: must be {what}"));
+    let mut n = Vec::with_capacity(numbers.len());
+    for (k, v) in numbers.iter() {
+        let k: String = k.extract()?;
+        let v = v.extract::<f64>().map_err(|_| wrong(&k, "a number"))?;
+        n.push((k, v));
+    }
+    let mut s = Vec::with_capacity(texts.len());
+    for (k, v) in texts.iter() {
+        let k: String = k.extract()?;
+        let v = v.extract::<String>().map_err(|_| wrong(&k, "a text"))?;
+        s.push((k, v));
+    }
+    let mut t = Vec::with_capacity(tables.len());
+    for (k, v) in tables.iter() {
+        let k: String = k.extract()?;
+        let (tt, vv) = v
+            .extract::<(Vec<f64>, Vec<f64>)>()
+            .map_err(|_| wrong(&k, "a table (t, values)"))?;
+        let table = Table::new(tt, vv).map_err(|e| PyValueError::new_err(format!("{k}: {e}")))?;
+        t.push((k, table));
+    }
+    Ok((n, s, t))
+}
 
 /// The overrides of a batch, row-major, after checking their shape: (runs, values).
 pub(crate) fn batch_values(

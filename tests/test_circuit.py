@@ -249,10 +249,10 @@ def test_breakpoint_off_grid_is_refused():
         ehpy.Scenario.builtin("hydcyl4").replace(cylinder=[{}, {"area": {"t": [0.0, 0.033333], "a": [0, 1e-4]}}])
     # the core refuses it too, when Python validation is bypassed
     from ehpy import _core
-    args = circuit.core_args(sc.resolved)
-    args.update(dt=1e-4, flow=(flow["t"], flow["q"]))
+    numbers, texts, tables = circuit.core_args(sc.resolved)
+    numbers["sim.dt"], tables["pump.flow"] = 1e-4, (flow["t"], flow["q"])
     with pytest.raises(ValueError, match="pump.flow: breakpoint t = 0.040005 is not on the time grid"):
-        _core.simulate_circuit(args)
+        _core.simulate_circuit(numbers, texts, tables)
 
 
 @pytest.mark.parametrize("change, key", [

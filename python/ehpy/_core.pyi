@@ -68,15 +68,21 @@ CIRCUIT_SCALAR_SIGNALS: list[str]
 CIRCUIT_CYLINDER_SIGNALS: list[str]
 CIRCUIT_ROD_SIGNALS: list[str]
 
-# config: t_end, dt, method, save_every, t_skip, c2, flow (t, q), cylinders [{k, ac, v30, beta,
-# cd, rho, c1, p3_0, area (t, a)}], rod {m, inertia, length, g} or None (ehpy.circuit.core_args)
-def simulate_circuit(config: dict[str, Any]) -> dict[str, Any]: ...
-def circuit_guidance(config: dict[str, Any]) -> dict[str, Any]: ...
+# the servo's convention: flat dotted numbers (sim.dt, pump.c2, cylinder[2].k, rod.m, ...), texts
+# (sim.method) and tables (pump.flow, valve.area, cylinder[1].area) (ehpy.models.circuit.core_args)
+def simulate_circuit(
+    numbers: dict[str, float], texts: dict[str, str], tables: dict[str, tuple[list[float], list[float]]]
+) -> dict[str, Any]: ...
+def circuit_guidance(
+    numbers: dict[str, float], texts: dict[str, str], tables: dict[str, tuple[list[float], list[float]]]
+) -> dict[str, Any]: ...
 # a batch: numeric override keys (pump.c2, pump.q_scale, valve.cd, cylinder[1].k, rod.m, ...)
 # with values (n, len(keys)); metrics (n, M), names, invalid [(run, reason)]; with keep t, traj,
 # traj_cylinder (n, S, T, cylinders) and traj_rod (or None), else all None
 def simulate_circuit_batch(
-    config: dict[str, Any],
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
     keys: list[str],
     values: npt.NDArray[np.float64],
     keep: bool = False,

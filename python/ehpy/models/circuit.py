@@ -26,7 +26,6 @@ Metrics: see :data:`METRIC_DOC`.
 from __future__ import annotations
 
 import copy
-import math
 import os
 import re
 from collections.abc import Mapping
@@ -216,34 +215,38 @@ def _check_numerics(r: dict[str, Any], source: str) -> None:
                                 f"breakpoint not on the time grid i·dt (dt = {dt!r}); move it or change sim.dt")
 
 
-def core_args(resolved: Mapping[str, Any]) -> dict[str, Any]:
-    """The configuration dict ``simulate_circuit`` takes, for a resolved scenario."""
+def core_args(resolved: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, str],
+                                                      dict[str, tuple[list[float], list[float]]]]:
+    """The core's configuration of a resolved scenario in the servo's convention: flat dotted
+    numbers, texts and tables (``sim.dt``, ``sim.method``, ``pump.flow``, ``cylinder[2].k``,
+    ``cylinder[1].area``, ``rod.m``, …), every cylinder's valve keys resolved."""
     sim, pump, valve = resolved["sim"], resolved["pump"], resolved["valve"]
     rod = resolved.get("rod")
-    cylinders = []
-    for c in resolved["cylinder"]:
-        area = c.get("area", valve["area"])
+    numbers: dict[str, float] = {f"sim.{k}": sim[k] for k in ("t_end", "dt", "save_every", "t_skip")}
+    numbers["pump.c2"] = pump["c2"]
+    tables = {"pump.flow": (list(pump["flow"]["t"]), list(pump["flow"]["q"]))}
+    for i, c in enumerate(resolved["cylinder"], 1):
         if "p3_0" in c:
             p3_0 = c["p3_0"]
         else:  # the rod at rest: each piston carries half the weight
             p3_0 = rod["g"] * rod["m"] / (2.0 * c["ac"]) if rod else 0.0
-        cylinders.append({
-            "k": float(c.get("k", math.nan)), "ac": c["ac"], "v30": c["v30"], "beta": c["beta"],
-            "cd": c.get("cd", valve["cd"]), "rho": c.get("rho", valve["rho"]), "c1": c.get("c1", valve["c1"]),
-            "p3_0": float(p3_0), "area": (list(area["t"]), list(area["a"])),
-        })
-    return {
-        "t_end": sim["t_end"], "dt": sim["dt"], "method": sim["method"], "save_every": sim["save_every"],
-        "t_skip": sim["t_skip"], "c2": pump["c2"], "flow": (list(pump["flow"]["t"]), list(pump["flow"]["q"])),
-        "cylinders": cylinders, "rod": dict(rod) if rod else None,
-    }
+        fields = {"ac": c["ac"], "v30": c["v30"], "beta": c["beta"], "p3_0": float(p3_0),
+                  **{k: c.get(k, valve[k]) for k in ("cd", "rho", "c1")}}
+        if not rod:  # the rod's pistons have no spring
+            fields["k"] = c["k"]
+        numbers.update({f"cylinder[{i}].{k}": v for k, v in fields.items()})
+        area = c.get("area", valve["area"])
+        tables[f"cylinder[{i}].area"] = (list(area["t"]), list(area["a"]))
+    if rod:
+        numbers.update({f"rod.{k}": v for k, v in rod.items()})
+    return numbers, {"sim.method": sim["method"]}, tables
 
 
 def simulate(resolved: Mapping[str, Any], source: str) -> Any:
     """Runs a resolved circuit scenario in Rust (GIL released) and returns an :class:`ehpy.Result`
     of kind ``"circuit"``."""
     try:
-        out = simulate_circuit(core_args(resolved))
+        out = simulate_circuit(*core_args(resolved))
     except ValueError as e:
         raise ScenarioError(source, "", "", str(e)) from None
     t = out.pop("t")
@@ -436,7 +439,7 @@ class CircuitModel(Model):
         keys, cols = batch_columns(sc.resolved, overrides)
         values = np.ascontiguousarray(np.column_stack(cols)) if cols else np.zeros((n, 0))
         try:
-            out = simulate_circuit_batch(core_args(sc.resolved), keys, values, keep=keep,
+            out = simulate_circuit_batch(*core_args(sc.resolved), keys, values, keep=keep,
                                                threads=threads, progress=progress)
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
@@ -466,7 +469,7 @@ class CircuitModel(Model):
 
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         try:
-            return circuit_guidance(sc.core_args())
+            return circuit_guidance(*sc.core_args())
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
 

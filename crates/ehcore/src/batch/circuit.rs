@@ -20,133 +20,13 @@
 //! gives that run status 3 (its message in `invalid`), the others still run. Each run is
 //! computed on its own, so results are bit-identical for any thread count.
 
+pub use crate::model::circuit::keys::{apply, numeric_keys, parse_key, Key};
 use crate::model::circuit::{
     metric_names, simulate, CircuitConfig, CYLINDER_SIGNALS, ROD_SIGNALS, SCALAR_SIGNALS,
     STATUS_CANCELLED, STATUS_INVALID,
 };
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
-/// Cylinder fields a batch may override.
-const CYL_FIELDS: [&str; 8] = ["k", "ac", "v30", "beta", "cd", "rho", "c1", "p3_0"];
-const VALVE_FIELDS: [&str; 3] = ["cd", "rho", "c1"];
-const ROD_FIELDS: [&str; 4] = ["m", "inertia", "length", "g"];
-
-/// A parsed override key.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Key {
-    C2,
-    QScale,
-    /// A valve field on every cylinder (index into [`VALVE_FIELDS`] order: cd, rho, c1).
-    Valve(usize),
-    /// Cylinder index (zero-based) and field (index into `CYL_FIELDS`).
-    Cylinder(usize, usize),
-    /// Rod field (m, inertia, length, g).
-    Rod(usize),
-    TSkip,
-}
-
-/// Every key a batch over `cfg` accepts.
-pub fn numeric_keys(cfg: &CircuitConfig) -> Vec<String> {
-    let rod = cfg.rod.is_some();
-    let mut k: Vec<String> = vec!["pump.c2".into(), "pump.q_scale".into()];
-    k.extend(VALVE_FIELDS.iter().map(|f| format!("valve.{f}")));
-    for i in 1..=cfg.cylinders.len() {
-        for f in CYL_FIELDS {
-            if !(rod && f == "k") {
-                k.push(format!("cylinder[{i}].{f}"));
-            }
-        }
-    }
-    if rod {
-        k.extend(ROD_FIELDS.iter().map(|f| format!("rod.{f}")));
-    }
-    k.push("sim.t_skip".into());
-    k
-}
-
-/// Parses `key` for a batch over `cfg`; the error names the key and lists the allowed ones.
-pub fn parse_key(cfg: &CircuitConfig, key: &str) -> Result<Key, String> {
-    let unknown = || {
-        format!(
-            "{key}: not a numeric circuit key; allowed: {}",
-            numeric_keys(cfg).join(", ")
-        )
-    };
-    let (head, field) = key.rsplit_once('.').ok_or_else(unknown)?;
-    let pos = |list: &[&str]| list.iter().position(|f| *f == field);
-    match head {
-        "pump" => match field {
-            "c2" => Ok(Key::C2),
-            "q_scale" => Ok(Key::QScale),
-            _ => Err(unknown()),
-        },
-        "valve" => pos(&VALVE_FIELDS).map(Key::Valve).ok_or_else(unknown),
-        "rod" if cfg.rod.is_some() => pos(&ROD_FIELDS).map(Key::Rod).ok_or_else(unknown),
-        "sim" if field == "t_skip" => Ok(Key::TSkip),
-        _ => {
-            let i = head
-                .strip_prefix("cylinder[")
-                .and_then(|s| s.strip_suffix(']'))
-                .and_then(|s| s.parse::<usize>().ok())
-                .filter(|i| (1..=cfg.cylinders.len()).contains(i))
-                .ok_or_else(unknown)?;
-            let f = pos(&CYL_FIELDS).ok_or_else(unknown)?;
-            if cfg.rod.is_some() && field == "k" {
-                return Err(format!(
-                    "{key}: not used with a rod (the pistons drive the rod directly, no spring)"
-                ));
-            }
-            Ok(Key::Cylinder(i - 1, f))
-        }
-    }
-}
-
-/// Sets one parsed key on `cfg` (validation of the result is [`CircuitConfig::validate`]'s).
-pub fn apply(cfg: &mut CircuitConfig, key: Key, v: f64) -> Result<(), String> {
-    match key {
-        Key::C2 => cfg.c2 = v,
-        Key::QScale => {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("pump.q_scale = {v}: must be a finite number >= 0"));
-            }
-            cfg.flow.v.iter_mut().for_each(|q| *q *= v);
-        }
-        Key::Valve(f) => {
-            for c in cfg.cylinders.iter_mut() {
-                *match f {
-                    0 => &mut c.cd,
-                    1 => &mut c.rho,
-                    _ => &mut c.c1,
-                } = v;
-            }
-        }
-        Key::Cylinder(i, f) => {
-            let c = &mut cfg.cylinders[i];
-            *match f {
-                0 => &mut c.k,
-                1 => &mut c.ac,
-                2 => &mut c.v30,
-                3 => &mut c.beta,
-                4 => &mut c.cd,
-                5 => &mut c.rho,
-                6 => &mut c.c1,
-                _ => &mut c.p3_0,
-            } = v;
-        }
-        Key::Rod(f) => {
-            let r = cfg.rod.as_mut().expect("rod key without a rod");
-            *match f {
-                0 => &mut r.m,
-                1 => &mut r.inertia,
-                2 => &mut r.length,
-                _ => &mut r.g,
-            } = v;
-        }
-        Key::TSkip => cfg.sim.t_skip = v,
-    }
-    Ok(())
-}
 
 /// Results of a circuit batch.
 #[derive(Clone, Debug, Default)]

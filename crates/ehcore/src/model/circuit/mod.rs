@@ -60,6 +60,7 @@ use crate::common::table::{off_grid, Table};
 use crate::config::{Method, Sim};
 use nalgebra::DMatrix;
 
+pub mod keys;
 mod run;
 pub use run::*;
 
