@@ -12,7 +12,7 @@ import time
 
 import ehpy
 import numpy as np
-from ehpy.fit import replay
+from ehpy.analysis.fit import replay
 
 
 def best_of(fn, repeat):

@@ -11,7 +11,7 @@ import sys
 import ehpy
 import numpy as np
 import pytest
-from ehpy.fit import fit
+from ehpy.analysis.fit import fit
 from scipy.integrate import solve_ivp
 
 KEYS = ["plant.kv", "plant.beta_e", "plant.b"]

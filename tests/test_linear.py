@@ -13,8 +13,9 @@ import warnings
 import ehpy
 import numpy as np
 import pytest
-from ehpy import _core, linear
-from ehpy.frequency import frequency_response
+from ehpy import _core
+from ehpy.analysis import linear
+from ehpy.analysis.frequency import frequency_response
 
 control = pytest.importorskip("control")
 

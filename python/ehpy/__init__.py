@@ -11,10 +11,10 @@ from __future__ import annotations
 from typing import Any
 
 from ._core import __version__
+from .analysis.fit import fit
+from .analysis.frequency import frequency_response
+from .analysis.linear import linearize
 from .errors import ScenarioError
-from .fit import fit
-from .frequency import frequency_response
-from .linear import linearize
 from .result import Result
 from .scenario import Scenario
 from .simulate import BatchResult, simulate, simulate_batch

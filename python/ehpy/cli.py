@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         getattr(module, fn)(sub)
     for mod in ("linear", "frequency", "fit"):
-        __import__(f"ehpy.{mod}", fromlist=["add_parsers"]).add_parsers(sub)
+        __import__(f"ehpy.analysis.{mod}", fromlist=["add_parsers"]).add_parsers(sub)
     return p
 
 

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ScenarioError
-from .scenario import Scenario
+from ..errors import ScenarioError
+from ..scenario import Scenario
 
 #: Default frequencies [Hz]: 40 from 1 Hz to 300 Hz (below half the sampling rate of a law).
 DEFAULT_RANGE = (1.0, 300.0)
@@ -63,7 +63,7 @@ class FrequencyResponse:
 
     def save(self, out_dir: str | os.PathLike[str]) -> list[Path]:
         """Writes ``frequency_response.csv`` (one row per run) and ``frequency_response.json``."""
-        from .result import atomic_write
+        from ..result import atomic_write
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         rows = self.rows()
@@ -87,7 +87,7 @@ class FrequencyResponse:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .result import atomic_write
+        from ..result import atomic_write
         fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
         ax1.semilogx(self.freqs, 20 * np.log10(self.gain_linear), "k-", label="linearised")
         ax2.semilogx(self.freqs, self.phase_linear, "k-")
@@ -167,6 +167,7 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
     >>> fr.gain.shape
     (1, 2)
     """
+    from ..simulate import simulate_batch
     from .linear import (
         LinearizationWarning,
         _as_scenario,
@@ -175,7 +176,6 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
         require_control,
         tracking_response,
     )
-    from .simulate import simulate_batch
     require_control()
     sc = _as_scenario(sc)
     _check_servo(sc)
@@ -264,7 +264,7 @@ def _floats(text: str, name: str) -> list[float]:
 
 
 def cmd_frequency_response(args: Any) -> int:
-    from .cli import _scenario
+    from ..cli import _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)

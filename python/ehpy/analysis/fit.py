@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ScenarioError
-from .scenario import Scenario
+from ..errors import ScenarioError
+from ..scenario import Scenario
 
 #: Relative step of the finite-difference Jacobian (the runs are smooth in the parameters:
 #: fixed step, no adaptivity).
@@ -55,7 +55,7 @@ class FitResult:
 
     def save(self, out_dir: str | os.PathLike[str]) -> list[Path]:
         """Writes ``fit.json`` and ``fit.png`` to ``out_dir``."""
-        from .result import atomic_write
+        from ..result import atomic_write
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         pj, pp = d / "fit.json", d / "fit.png"
@@ -68,7 +68,7 @@ class FitResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .result import atomic_write
+        from ..result import atomic_write
         names = list(self.measured)
         fig, axes = plt.subplots(2 * len(names), 1, sharex=True, figsize=(8, 2.6 * 2 * len(names)))
         for k, name in enumerate(names):
@@ -151,7 +151,7 @@ def _check_data(cols: dict[str, np.ndarray], src: str, n_keys: int) -> tuple[np.
 
 
 def _check_keys(sc: Scenario, keys: Sequence[str]) -> dict[str, float]:
-    from . import _core
+    from .. import _core
     allowed = set(_core.SERVO_NUMERIC_KEYS)
     if not keys:
         raise ScenarioError("--keys", "keys", "", "give at least one key, e.g. plant.kv,plant.beta_e")
@@ -222,7 +222,7 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     Examples
     --------
     >>> import numpy as np, ehpy
-    >>> from ehpy.fit import replay
+    >>> from ehpy.analysis.fit import replay
     >>> sc = ehpy.Scenario.builtin("paper").replace(**{"disturbance.offset": 0.0, "disturbance.amplitude": 0.0})
     >>> t = np.arange(2001) * 1e-4
     >>> u = 0.2 * np.sin(2 * np.pi * 40 * t)
@@ -234,8 +234,8 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     """
     from scipy.optimize import least_squares
 
+    from ..simulate import simulate_batch
     from .linear import _as_scenario
-    from .simulate import simulate_batch
     sc = _as_scenario(scenario)
     if sc.model != "servo":
         raise ScenarioError(sc.source, "model", sc.model, "fitting replays the servo plant: model = \"servo\"")
@@ -346,12 +346,12 @@ def replay_scenario(sc: Scenario, t: np.ndarray, u: np.ndarray, *, x3_0: float |
 
 def replay(sc: Scenario, t: np.ndarray, u: np.ndarray) -> Any:
     """Runs ``u`` open loop on the scenario's plant (see :func:`replay_scenario`); a Result."""
-    from .simulate import simulate
+    from ..simulate import simulate
     return simulate(replay_scenario(sc, t, u), force=True)
 
 
 def cmd_fit(args: Any) -> int:
-    from .cli import _scenario
+    from ..cli import _scenario
     sc = _scenario(args.scenario, args.set)
     keys = [k.strip() for k in args.keys.split(",") if k.strip()]
     res = fit(args.data, sc, keys, threads=args.threads)

@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from . import _core
-from .errors import ScenarioError
-from .scenario import Scenario
+from .. import _core
+from ..errors import ScenarioError
+from ..scenario import Scenario
 
 INSTALL_HINT = "linear analysis needs python-control: pip install ehpy[control]"
 
@@ -71,7 +71,7 @@ def operating_point(sc: Scenario, at: float = 0.0) -> OperatingPoint:
         raise ScenarioError(sc.source, "at", at, f"must be a time in [0, sim.t_end = {t_end:g}] s")
     n = max(1, round(at / dt))
     run = sc.replace(**{"sim.t_end": n * dt, "sim.save_every": n, "sim.t_skip": 0.0})
-    from .simulate import simulate
+    from ..simulate import simulate
     r = simulate(run, force=True)
     i = 0 if at == 0.0 else len(r.t) - 1
     if r.status == 1:
@@ -466,7 +466,7 @@ def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .result import atomic_write
+    from ..result import atomic_write
     sc = _as_scenario(sc)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", LinearizationWarning)
@@ -493,7 +493,7 @@ def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str
 
 
 def cmd_linearize(args: Any) -> int:
-    from .cli import _scenario
+    from ..cli import _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from .result import Result
-from .stability import StabilityReport, check
+from ..result import Result
+from ..stability import StabilityReport, check
 
 TIME_EPS = 1e-12  # a saved time within this of a window's end is inside it (grid round-off)
 
