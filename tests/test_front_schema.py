@@ -83,3 +83,16 @@ def test_circuit_metric_names_are_a_real_runs(name):
     sc = ehpy.Scenario.builtin(name).replace(**{"sim.t_end": 0.002})
     r = ehpy.simulate(sc)
     assert list(r.metrics) == metric_names(sc.resolved)
+
+
+def test_analysis_modules_keep_their_old_names():
+    import importlib
+
+    from ehpy.analysis import fit as fit_module
+    from ehpy.analysis import frequency, linear
+    for old, new in (("ehpy.linear", linear), ("ehpy.frequency", frequency), ("ehpy.fit", fit_module)):
+        assert importlib.import_module(old) is new
+    from ehpy.fit import replay  # noqa: F401  (the old module path)
+    from ehpy.linear import linearize
+    assert ehpy.fit is fit_module.fit and ehpy.linearize is linearize
+    assert ehpy.frequency_response is frequency.frequency_response

@@ -8,9 +8,12 @@
 
 from __future__ import annotations
 
+import sys as _sys
 from typing import Any
 
 from ._core import __version__
+from .analysis import fit as _fit_module
+from .analysis import frequency, linear
 from .analysis.fit import fit
 from .analysis.frequency import frequency_response
 from .analysis.linear import linearize
@@ -34,6 +37,12 @@ __all__ = [
     "simulate_batch",
     "tune",
 ]
+
+# the modules' names before ehpy.analysis (ehpy.linear, ehpy.frequency, ehpy.fit) still import,
+# as the same module objects; ``ehpy.fit`` itself stays the function
+for _name, _module in (("linear", linear), ("frequency", frequency), ("fit", _fit_module)):
+    _sys.modules.setdefault(f"{__name__}.{_name}", _module)
+
 
 
 def montecarlo(study: Any, out: Any = None, client: Any = None, progress: bool = True, **kwargs: Any) -> Any:
