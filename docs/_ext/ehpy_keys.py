@@ -16,7 +16,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from ehpy.units import DOC, describe, drift, flatten, load_schemas, rows
+from ehpy.keyref import describe, drift, flatten, load_schemas, rows
+from ehpy.units import DOC
 
 __all__ = ["DOC", "describe", "drift", "flatten", "load_schemas", "rows", "setup"]
 

@@ -2,44 +2,17 @@
 docs/keys.md, ``ehpy scenarios show NAME --all`` and the axis labels of the figures.
 
 ``DOC[family][dotted key]`` is ``(unit, meaning)``; ``"-"`` means no unit. Defaults and bounds are
-not repeated here: :func:`rows` reads them from the schemas. :func:`drift` lists schema keys
-without an entry and entries the schema no longer has (the docs build fails on either).
+not repeated here: :func:`ehpy.keyref.rows` reads them from the schemas, and
+:func:`ehpy.keyref.drift` lists schema keys without an entry here and entries the schema no
+longer has (the docs build fails on either). This module reads no schema, so results and figures
+can label their axes without importing the models.
 """
 
 from __future__ import annotations
 
-import math
 import re
-from collections.abc import Iterator, Mapping
-from typing import Any
 
-__all__ = ["DOC", "METRICS", "SIGNALS", "describe", "drift", "family_of", "flatten", "label", "load_schemas",
-           "quantity", "rows", "unit"]
-
-SECTIONS_LISTED = {"circuit": {"cylinder": "cylinder[i]"}}
-
-
-def load_schemas() -> dict[str, Mapping[str, Any]]:
-    """{model family: schema}; the only import of the package's schema locations."""
-    from ehpy.models.circuit import SCHEMA, VALVE_KEYS
-    from ehpy.models.servo import SERVO_SCHEMA
-
-    circuit = dict(SCHEMA)
-    # a [[cylinder]] table may carry its own valve keys (else the [valve] ones)
-    circuit["cylinder"] = {**SCHEMA["cylinder"], **{k: ("inherit", SCHEMA["valve"][k]) for k in VALVE_KEYS}}
-    return {"servo": SERVO_SCHEMA, "circuit": circuit}
-
-
-def flatten(family: str, schema: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
-    """(dotted key, spec) in schema order; list sections get their ``[i]`` index."""
-    rename = SECTIONS_LISTED.get(family, {})
-    for k, v in schema.items():
-        name = rename.get(k, k) if not prefix else k
-        if isinstance(v, Mapping):
-            yield from flatten(family, v, prefix + name + ".")
-        else:
-            yield prefix + name, v
-
+__all__ = ["DOC", "METRICS", "SIGNALS", "family_of", "label", "quantity", "unit"]
 
 # (unit, meaning). "-" for no unit.
 _PLANT = {
@@ -168,79 +141,6 @@ C.update({
     "rod.length": ("m", "distance between the two cylinders"),
     "rod.g": ("m/s²", "gravity"),
 })
-
-
-def _g(x: float) -> str:
-    if isinstance(x, float) and math.isinf(x):
-        return "inf"
-    return f"{x:g}"
-
-
-def describe(spec: Any) -> tuple[str, str]:
-    """(default, allowed) of one schema entry, read from the entry itself."""
-    inherit = isinstance(spec, tuple) and spec[0] == "inherit"
-    if inherit:
-        spec = spec[1]
-    cls = type(spec).__name__
-    if cls == "Num":
-        default = _g(spec.default)
-        kind = "integer" if spec.integer else "number"
-        if spec.choices is not None:
-            allowed = " or ".join(str(c) for c in spec.choices)
-        elif spec.gt is not None:
-            allowed = f"{kind} > {_g(spec.gt)}"
-        elif spec.ge is not None:
-            allowed = f"{kind} ≥ {_g(spec.ge)}"
-        else:
-            allowed = kind
-        if spec.inf:
-            allowed += ", or inf"
-    elif cls == "Text":
-        default = f'"{spec.default}"'
-        allowed = " | ".join(f'"{c}"' for c in spec.choices)
-    elif cls == "Bool":
-        default = "true" if spec.default else "false"
-        allowed = "true | false"
-    elif cls == "Vec":
-        default = "[" + ", ".join(_g(x) for x in spec.default) + "]"
-        allowed = f"{len(spec.default)} numbers"
-    elif cls == "Tbl":
-        d = spec.default or {}
-        default = "{" + ", ".join(f"{k} = [{', '.join(_g(x) for x in v)}]" for k, v in d.items()) + "}"
-        allowed = f"table {{t, {spec.col}}}, t not decreasing"
-    else:
-        raise TypeError(f"unknown schema entry {spec!r}")
-    if inherit:
-        default = "the [valve] value"
-    return default, allowed
-
-
-def rows(family: str) -> list[tuple[str, str, str, str, str]]:
-    """(key, unit, default, allowed, meaning) for every key of one schema."""
-    schema = load_schemas()[family]
-    doc = DOC[family]
-    out = []
-    for key, spec in flatten(family, schema):
-        unit, meaning = doc[key]
-        default, allowed = describe(spec)
-        if key.startswith("controller.model."):
-            default = f"plant.{key.rsplit('.', 1)[1]}"
-        out.append((key, unit, default, allowed, meaning))
-    return out
-
-
-def drift() -> list[str]:
-    """Schema keys without a DOC entry, and DOC entries the schema no longer has."""
-    problems = []
-    for family, schema in load_schemas().items():
-        keys = [k for k, _ in flatten(family, schema)]
-        problems += [f"{family} key {k!r} has no unit/meaning entry in ehpy/units.py"
-                     for k in keys if k not in DOC[family]]
-        problems += [f"{family} key {k!r} is documented in ehpy/units.py but not in the schema"
-                     for k in DOC[family] if k not in keys]
-    return problems
-
-
 
 
 def family_of(model: str) -> str:

@@ -33,10 +33,10 @@ pub mod sampled;
 pub mod servo;
 
 pub use eigen::{balanced_eigenvalues, pressure_mode_name};
-pub use sampled::{sampled_loop_map, sampled_loop_radius};
+pub use sampled::{sampled_loop_map, sampled_loop_radius, servo_guidance};
 pub use servo::{
-    error_dynamics, hydraulic_frequency, pressure_pole, servo_guidance, servo_loop_matrix,
-    servo_modes, Loop, ServoOptions,
+    error_dynamics, hydraulic_frequency, pressure_pole, servo_loop_matrix, servo_modes, Loop,
+    ServoOptions,
 };
 
 use crate::config::Method;

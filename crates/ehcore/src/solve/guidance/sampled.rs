@@ -1,9 +1,11 @@
 //! The sampled-data loop: the law held over a control period T while the plant runs, the
-//! observers by Euler at T; its one-period map and the largest period that keeps it stable.
+//! observers by Euler at T; its one-period map and the largest period that keeps it stable; and
+//! the servo's verdict ([`servo_guidance`]), the continuous modes joined with that check.
 
 use super::eigen::{balance, balanced_eigenvalues};
-use super::servo::{servo_loop_matrix, Loop, ServoOptions};
-use crate::config::{Gains, Model, Plant};
+use super::servo::{servo_loop_matrix, servo_modes, Loop, ServoOptions};
+use super::{assess, Guidance, Verdict};
+use crate::config::{Gains, Model, Plant, ServoConfig};
 use nalgebra::DMatrix;
 
 /// The sampled-data loop over one control period T (docs/numerics.md): u_k is the law, linearised, at
@@ -116,4 +118,52 @@ fn scan_up(t: f64, stable: impl Fn(f64) -> bool) -> Option<f64> {
         best = Some(t);
     }
     best
+}
+
+/// Modes and verdict for a servo run as configured; a sampled law is also checked as the
+/// sampled-data loop it is ([`sampled_loop_radius`]).
+pub fn servo_guidance(c: &ServoConfig) -> Guidance {
+    let o = ServoOptions::from_config(c);
+    let mut g = assess(
+        servo_modes(&c.plant, &c.model, &c.gains, &o),
+        c.sim.method,
+        c.sim.dt,
+    );
+    let t = o.control_period;
+    if let Some(rho) = sampled_loop_radius(&c.plant, &c.model, &c.gains, &o, t) {
+        let safe = largest_stable_period(&c.plant, &c.model, &c.gains, &o, t);
+        g.sampled_loop = Some((rho, safe));
+        // stable at t but not at some shorter period: an island between resonances of the
+        // held plant, which the nonlinear loop does not keep
+        let island = rho < 1.0 && safe.is_none_or(|s| s < t / STEP);
+        if rho >= 1.0 || island {
+            // control_period is a multiple of dt
+            let dt = c.sim.dt;
+            let fix = match safe {
+                None => format!("no period down to {:.1e} is stable", t * SCAN_FROM),
+                Some(s) if s >= dt => {
+                    format!("use control_period <= {:.1e}", (s / dt).floor() * dt)
+                }
+                Some(s) => format!(
+                    "only periods below {s:.1e} are stable, shorter than dt = {dt:.1e}: run the law continuously (control_period = 0) or refine dt"
+                ),
+            };
+            let what = if island {
+                format!(
+                    "is stable at this period ({rho:.3}) only in a window: shorter periods diverge"
+                )
+            } else {
+                format!("diverges (spectral radius {rho:.3} > 1)")
+            };
+            g.warnings.insert(
+                0,
+                format!(
+                    "control_period = {t:.1e}: the sampled loop (the plant over one period with u held, the law and observers updated once a period) {what}; {fix}"
+                ),
+            );
+            g.verdict = Verdict::Unstable;
+            g.message = g.warnings.join("; ");
+        }
+    }
+    g
 }

@@ -2,8 +2,7 @@
 //! operating point, each eigenvalue named after the closed-form estimate it matches.
 
 use super::eigen::balanced_eigenvalues;
-use super::sampled::{largest_stable_period, sampled_loop_radius, SCAN_FROM, STEP};
-use super::{assess, Guidance, Mode, ModeKind, Verdict};
+use super::{Mode, ModeKind};
 use crate::config::{ControllerKind, Gains, Model, Plant, Pump, RefKind, ServoConfig, SupplyModel};
 use crate::model::valve;
 use nalgebra::{Complex, DMatrix, Matrix3};
@@ -346,52 +345,4 @@ pub fn servo_modes(plant: &Plant, model: &Model, g: &Gains, o: &ServoOptions) ->
     }
     modes.sort_by(|a, b| b.magnitude().total_cmp(&a.magnitude()));
     modes
-}
-
-/// Modes and verdict for a servo run as configured; a sampled law is also checked as the
-/// sampled-data loop it is ([`sampled_loop_radius`]).
-pub fn servo_guidance(c: &ServoConfig) -> Guidance {
-    let o = ServoOptions::from_config(c);
-    let mut g = assess(
-        servo_modes(&c.plant, &c.model, &c.gains, &o),
-        c.sim.method,
-        c.sim.dt,
-    );
-    let t = o.control_period;
-    if let Some(rho) = sampled_loop_radius(&c.plant, &c.model, &c.gains, &o, t) {
-        let safe = largest_stable_period(&c.plant, &c.model, &c.gains, &o, t);
-        g.sampled_loop = Some((rho, safe));
-        // stable at t but not at some shorter period: an island between resonances of the
-        // held plant, which the nonlinear loop does not keep
-        let island = rho < 1.0 && safe.is_none_or(|s| s < t / STEP);
-        if rho >= 1.0 || island {
-            // control_period is a multiple of dt
-            let dt = c.sim.dt;
-            let fix = match safe {
-                None => format!("no period down to {:.1e} is stable", t * SCAN_FROM),
-                Some(s) if s >= dt => {
-                    format!("use control_period <= {:.1e}", (s / dt).floor() * dt)
-                }
-                Some(s) => format!(
-                    "only periods below {s:.1e} are stable, shorter than dt = {dt:.1e}: run the law continuously (control_period = 0) or refine dt"
-                ),
-            };
-            let what = if island {
-                format!(
-                    "is stable at this period ({rho:.3}) only in a window: shorter periods diverge"
-                )
-            } else {
-                format!("diverges (spectral radius {rho:.3} > 1)")
-            };
-            g.warnings.insert(
-                0,
-                format!(
-                    "control_period = {t:.1e}: the sampled loop (the plant over one period with u held, the law and observers updated once a period) {what}; {fix}"
-                ),
-            );
-            g.verdict = Verdict::Unstable;
-            g.message = g.warnings.join("; ");
-        }
-    }
-    g
 }
