@@ -23,11 +23,10 @@ from ._core import ServoStepper
 from .errors import ScenarioError
 from .result import BatchResult, Result
 from .scenario import Scenario
+from .status import LAW_ERROR  # status of a run whose law raised (docs/status.md)
 
 __all__ = ["LAW_ERROR", "LAW_MARKER", "LawError", "is_law_spec", "law_name", "load_law", "run_law"]
 
-#: status of a run whose law raised (docs/status.md)
-LAW_ERROR = 5
 #: first line of a study run's scenario text that names its Python law
 LAW_MARKER = "# ehpy-law: "
 

@@ -26,7 +26,6 @@ Metrics: see :data:`METRIC_DOC`.
 from __future__ import annotations
 
 import copy
-import math
 import os
 import re
 from collections.abc import Mapping
@@ -39,6 +38,7 @@ from .._core import (
     CIRCUIT_ROD_SIGNALS,
     CIRCUIT_SCALAR_SIGNALS,
     circuit_guidance,
+    circuit_metric_names,
     simulate_circuit,
     simulate_circuit_batch,
 )
@@ -218,34 +218,38 @@ def _check_numerics(r: dict[str, Any], source: str) -> None:
                                 f"breakpoint not on the time grid i·dt (dt = {dt!r}); move it or change sim.dt")
 
 
-def core_args(resolved: Mapping[str, Any]) -> dict[str, Any]:
-    """The configuration dict ``simulate_circuit`` takes, for a resolved scenario."""
+def core_args(resolved: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, str],
+                                                      dict[str, tuple[list[float], list[float]]]]:
+    """The core's configuration of a resolved scenario in the servo's convention: flat dotted
+    numbers, texts and tables (``sim.dt``, ``sim.method``, ``pump.flow``, ``cylinder[2].k``,
+    ``cylinder[1].area``, ``rod.m``, …), every cylinder's valve keys resolved."""
     sim, pump, valve = resolved["sim"], resolved["pump"], resolved["valve"]
     rod = resolved.get("rod")
-    cylinders = []
-    for c in resolved["cylinder"]:
-        area = c.get("area", valve["area"])
+    numbers: dict[str, float] = {f"sim.{k}": sim[k] for k in ("t_end", "dt", "save_every", "t_skip")}
+    numbers["pump.c2"] = pump["c2"]
+    tables = {"pump.flow": (list(pump["flow"]["t"]), list(pump["flow"]["q"]))}
+    for i, c in enumerate(resolved["cylinder"], 1):
         if "p3_0" in c:
             p3_0 = c["p3_0"]
         else:  # the rod at rest: each piston carries half the weight
             p3_0 = rod["g"] * rod["m"] / (2.0 * c["ac"]) if rod else 0.0
-        cylinders.append({
-            "k": float(c.get("k", math.nan)), "ac": c["ac"], "v30": c["v30"], "beta": c["beta"],
-            "cd": c.get("cd", valve["cd"]), "rho": c.get("rho", valve["rho"]), "c1": c.get("c1", valve["c1"]),
-            "p3_0": float(p3_0), "area": (list(area["t"]), list(area["a"])),
-        })
-    return {
-        "t_end": sim["t_end"], "dt": sim["dt"], "method": sim["method"], "save_every": sim["save_every"],
-        "t_skip": sim["t_skip"], "c2": pump["c2"], "flow": (list(pump["flow"]["t"]), list(pump["flow"]["q"])),
-        "cylinders": cylinders, "rod": dict(rod) if rod else None,
-    }
+        fields = {"ac": c["ac"], "v30": c["v30"], "beta": c["beta"], "p3_0": float(p3_0),
+                  **{k: c.get(k, valve[k]) for k in ("cd", "rho", "c1")}}
+        if not rod:  # the rod's pistons have no spring
+            fields["k"] = c["k"]
+        numbers.update({f"cylinder[{i}].{k}": v for k, v in fields.items()})
+        area = c.get("area", valve["area"])
+        tables[f"cylinder[{i}].area"] = (list(area["t"]), list(area["a"]))
+    if rod:
+        numbers.update({f"rod.{k}": v for k, v in rod.items()})
+    return numbers, {"sim.method": sim["method"]}, tables
 
 
 def simulate(resolved: Mapping[str, Any], source: str) -> Any:
     """Runs a resolved circuit scenario in Rust (GIL released) and returns an :class:`ehpy.Result`
     of kind ``"circuit"``."""
     try:
-        out = simulate_circuit(core_args(resolved))
+        out = simulate_circuit(*core_args(resolved))
     except ValueError as e:
         raise ScenarioError(source, "", "", str(e)) from None
     t = out.pop("t")
@@ -385,14 +389,8 @@ def nominal(resolved: Mapping[str, Any], key: str) -> float:
 
 
 def metric_names(resolved: Mapping[str, Any]) -> list[str]:
-    """The metric names of a run, in the core's order (ehcore::circuit::metric_names)."""
-    names = ["status", "t_stop", "max_p1", "min_p1", "mean_p1", "final_p1", "max_loop_residual",
-             "max_newton_iterations"]
-    for i in range(1, len(resolved["cylinder"]) + 1):
-        names += [f"{f}_{i}" for f in ("max_p3", "final_p3", "max_x", "final_x", "max_abs_v")]
-    if "rod" in resolved:
-        names += ["max_z", "min_z", "final_z", "max_abs_theta", "final_theta"]
-    return names
+    """The metric names of a run, in the core's order (the core's own list)."""
+    return list(circuit_metric_names(len(resolved["cylinder"]), "rod" in resolved))
 
 
 def signal_names(resolved: Mapping[str, Any]) -> list[str]:
@@ -444,7 +442,7 @@ class CircuitModel(Model):
         keys, cols = batch_columns(sc.resolved, overrides)
         values = np.ascontiguousarray(np.column_stack(cols)) if cols else np.zeros((n, 0))
         try:
-            out = simulate_circuit_batch(core_args(sc.resolved), keys, values, keep=keep,
+            out = simulate_circuit_batch(*core_args(sc.resolved), keys, values, keep=keep,
                                                threads=threads, progress=progress)
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
@@ -474,7 +472,7 @@ class CircuitModel(Model):
 
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         try:
-            return circuit_guidance(sc.core_args())
+            return circuit_guidance(*sc.core_args())
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
 
