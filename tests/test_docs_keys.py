@@ -81,7 +81,7 @@ def test_listed_defaults_are_the_applied_defaults(keys) -> None:  # type: ignore
                 assert default == "plant." + path[-1]
                 continue
             want = float(node)
-            got = math.inf if default == "inf" else float(default)
+            got = {"inf": math.inf, "-inf": -math.inf}.get(default) or float(default)
             assert got == pytest.approx(want, rel=1e-5), f"{family} {key}: listed {default}, applied {node}"
             checked += 1
     assert checked > 60

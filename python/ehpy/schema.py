@@ -29,8 +29,11 @@ def did_you_mean(key: str, known: Any) -> str:
 
 class Num:
     def __init__(self, default: float, *, gt: float | None = None, ge: float | None = None,
-                 integer: bool = False, inf: bool = False, choices: tuple[int, ...] | None = None):
+                 integer: bool = False, inf: bool = False, choices: tuple[int, ...] | None = None,
+                 neg_inf: bool = False):
         self.default, self.gt, self.ge, self.integer, self.inf, self.choices = default, gt, ge, integer, inf, choices
+        # -inf allowed (a lower limit that is off)
+        self.neg_inf = neg_inf
 
     def check(self, source: str, key: str, v: Any) -> float:
         kind = "an integer" if self.integer else "a number"
@@ -38,9 +41,10 @@ class Num:
             raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
         if self.integer and (isinstance(v, float) and not v.is_integer()):
             raise ScenarioError(source, key, v, f"must be an integer{self._range()}")
-        if math.isnan(v) or (math.isinf(v) and not (self.inf and v > 0)):
+        if math.isnan(v) or (math.isinf(v) and not (self.inf and v > 0) and not (self.neg_inf and v < 0)):
             raise ScenarioError(source, key, v, f"must be a finite number{self._range()}"
-                                + (" (inf = no limit)" if self.inf else ""))
+                                + (" (inf = no limit)" if self.inf else "")
+                                + (" (-inf = no limit)" if self.neg_inf else ""))
         if self.gt is not None and not v > self.gt:
             raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
         if self.ge is not None and not v >= self.ge:

@@ -77,10 +77,37 @@ S.update({
     "sim.control_period": ("s", ("0: continuous controller; > 0 (a multiple of dt): sampled controller "
                                 "and observers, input held between samples")),
     "sim.t_skip": ("s", "metrics are taken over t ≥ t_skip (skips the start-up transient)"),
+    "sim.delay": ("periods", ("measurement delay: the law sees the position (and pressures) of this many "
+                             "control periods ago; needs control_period > 0")),
     "sim.force": ("-", "run even when the step-size guidance finds dt unstable for the method"),
     "plant.u_max": ("V", "input limit: u is clipped to ±u_max (inf: no limit)"),
     "plant.valve_tau": ("s", "spool time constant; 0: the spool follows u at once"),
     "plant.x0": ("m, m/s, Pa", "initial state [x1, x2, x3]"),
+    "plant.cylinder": ("-", ('load-pressure (the paper\'s cylinder, one load pressure x3) or two-chamber '
+                            '(chamber pressures pA, pB, a four-edge valve; the controller sees '
+                            'x3 = pA − (ab/aa)·pB)')),
+    "plant.volume": ("-", "two-chamber volumes: varying (VA = va0 + aa·x1, VB = vb0 − ab·x1) or constant"),
+    "plant.aa": ("m²", "cap-side piston area (two-chamber); 0: plant.ap"),
+    "plant.ab": ("m²", "rod-side piston area (two-chamber); 0: plant.ap"),
+    "plant.va0": ("m³", "cap-side chamber volume at x1 = 0 (two-chamber); 0: vt/2"),
+    "plant.vb0": ("m³", "rod-side chamber volume at x1 = 0 (two-chamber); 0: vt/2"),
+    "plant.pt": ("Pa", "tank pressure (two-chamber)"),
+    "plant.cil": ("m³/(s·Pa)", "internal (cross-piston) leakage coefficient (two-chamber)"),
+    "plant.cel": ("m³/(s·Pa)", "external leakage coefficient of each chamber (two-chamber)"),
+    "plant.pa0": ("Pa", "initial cap-side pressure (two-chamber); < 0: (ab/aa)·pb0, no net force"),
+    "plant.pb0": ("Pa", "initial rod-side pressure (two-chamber); < 0: ps/2"),
+    "plant.fc": ("N", "Coulomb friction force (smoothed Stribeck friction, on top of b·v)"),
+    "plant.fs": ("N", "static (breakaway) friction force; fc = fs = 0: no friction beyond b·v"),
+    "plant.vs": ("m/s", "Stribeck velocity: the static force decays to fc over about vs"),
+    "plant.v_eps": ("m/s", "smoothing velocity of the friction's sign, tanh(v/v_eps)"),
+    "plant.valve_wn": ("rad/s", "natural frequency of the second-order servo valve; 0: off (excludes valve_tau)"),
+    "plant.valve_zeta": ("-", "damping ratio of the second-order servo valve"),
+    "plant.xv_max": ("m", "spool stroke limit: the flows see xv clipped to ±xv_max (inf: none)"),
+    "plant.x_min": ("m", "lower end stop of the piston (-inf: none)"),
+    "plant.x_max": ("m", "upper end stop of the piston (inf: none)"),
+    "plant.stop_k": ("N/m", "end-stop contact stiffness"),
+    "plant.stop_b": ("N·s/m", "end-stop contact damping (reached at the depth stop_delta)"),
+    "plant.stop_delta": ("m", "penetration over which the end-stop damping is phased in"),
     "controller.kind": ("-", ("backstepping-dob (the paper's), backstepping (no observers), pid, "
                              "or none (open loop, u from controller.u)")),
     "controller.k1": ("1/s", "backstepping gain of the position error z1"),
@@ -117,6 +144,7 @@ S.update({
     "noise.position_std": ("m", "standard deviation of Gaussian noise on the measured position"),
     "noise.position_bound": ("m", "half-width of uniform noise on the measured position"),
     "noise.seed": ("-", "seed of the noise; run i of a batch draws from (seed, i)"),
+    "noise.position_quant": ("m", "position sensor resolution q: y = q·round((x1 + noise)/q); 0: off"),
     "pump.c2": ("m³/(s·Pa)", "laminar pump leakage (pump-fed)"),
     "pump.vs": ("m³", "supply volume; > 0 makes p1 a state, 0 an algebraic loop (pump-fed)"),
     "pump.beta": ("Pa", "bulk modulus of the supply volume (pump-fed)"),
@@ -172,7 +200,7 @@ C.update({
 
 def _g(x: float) -> str:
     if isinstance(x, float) and math.isinf(x):
-        return "inf"
+        return "inf" if x > 0 else "-inf"
     return f"{x:g}"
 
 
@@ -284,6 +312,7 @@ SIGNALS: dict[str, tuple[str, str]] = {
     "d3_hat": ("Pa/s", "pressure-equation disturbance estimate (DOB 2)"),
     "V1": ("-", "Lyapunov function V1"), "V2": ("-", "Lyapunov function V2"), "V3": ("-", "Lyapunov function V3"),
     "ps": ("Pa", "supply pressure"), "qs": ("m³/s", "supply flow drawn by the valve"),
+    "pa": ("Pa", "cap-side chamber pressure (two-chamber)"), "pb": ("Pa", "rod-side chamber pressure (two-chamber)"),
     "q_pump": ("m³/s", "pump flow"), "p1": ("Pa", "pump pressure"),
     "p2": ("Pa", "line pressure"), "p3": ("Pa", "chamber pressure"), "x": ("m", "piston position"),
     "v": ("m/s", "piston velocity"), "q": ("m³/s", "valve flow"), "area": ("m²", "valve opening"),

@@ -39,6 +39,16 @@ params!(
         m = 10.0, k = 50.0, b = 1000.0, ap = 4.812e-4, beta_e = 1.8e9, vt = 6.2e-5,
         ctl = 2.48815e-14, w = 5.2e-3, rho = 840.0, cd = 0.6, kv = 1.33e-5, ps = 12e6,
         u_max = f64::INFINITY, valve_tau = 0.0, x0_1 = 0.0, x0_2 = 0.0, x0_3 = 0.0,
+        // two-chamber cylinder (docs/model.md); 0 (areas, volumes) or < 0 (pressures): derived
+        aa = 0.0, ab = 0.0, va0 = 0.0, vb0 = 0.0, pt = 0.0, cil = 1.65815e-14, cel = 1.66e-14,
+        pa0 = -1.0, pb0 = -1.0,
+        // smoothed Stribeck friction
+        fc = 0.0, fs = 0.0, vs = 1e-3, v_eps = 1e-4,
+        // second-order servo valve (0: off) and the spool's stroke limit
+        valve_wn = 0.0, valve_zeta = 0.7, xv_max = f64::INFINITY,
+        // end stops
+        x_min = f64::NEG_INFINITY, x_max = f64::INFINITY, stop_k = 1e9, stop_b = 1e5,
+        stop_delta = 1e-4,
     }
 );
 
@@ -76,7 +86,7 @@ params!(
 
 params!(
     /// Sensor noise on the measured position.
-    Noise, "noise" { position_std = 0.0, position_bound = 0.0 }
+    Noise, "noise" { position_std = 0.0, position_bound = 0.0, position_quant = 0.0 }
 );
 
 params!(
@@ -105,6 +115,15 @@ pub enum RefKind {
     SmoothStep,
     Constant,
     Filtered,
+}
+
+/// The true plant's cylinder (docs/model.md).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cylinder {
+    /// the paper's load-pressure model (x3)
+    LoadPressure,
+    /// chamber pressures pA, pB
+    TwoChamber,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -187,6 +206,11 @@ pub struct Structure {
     /// Controller divides by sqrt(ps − sgn·x3) with the measured supply instead of the nominal.
     pub supply_measured: bool,
     pub pump_flow: Table,
+    pub cylinder: Cylinder,
+    /// two-chamber volumes held at va0, vb0 (`plant.volume = "constant"`)
+    pub volume_constant: bool,
+    /// `sim.delay`: the law sees the measurements of this many control periods ago.
+    pub delay: usize,
 }
 
 impl Default for Structure {
@@ -201,6 +225,9 @@ impl Default for Structure {
             supply: SupplyModel::Constant,
             supply_measured: false,
             pump_flow: Table::constant(1e-3),
+            cylinder: Cylinder::LoadPressure,
+            volume_constant: false,
+            delay: 0,
         }
     }
 }
@@ -223,7 +250,12 @@ pub struct ServoConfig {
 
 /// Keys of `Sim` and the seed: numeric, but changing them changes the grid, not a lane.
 /// Numeric keys that take whole numbers.
-pub const INTEGER_KEYS: &[&str] = &["controller.levant_order", "noise.seed", "sim.save_every"];
+pub const INTEGER_KEYS: &[&str] = &[
+    "controller.levant_order",
+    "noise.seed",
+    "sim.save_every",
+    "sim.delay",
+];
 
 /// A numeric key's lower bound.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -252,6 +284,7 @@ pub const SIM_KEYS: &[&str] = &[
     "sim.save_every",
     "sim.control_period",
     "sim.t_skip",
+    "sim.delay",
     "noise.seed",
 ];
 
@@ -313,6 +346,10 @@ impl ServoConfig {
                         self.sim.t_skip = v;
                         true
                     }
+                    "delay" => {
+                        self.structure.delay = v as usize;
+                        v >= 0.0 && v.fract() == 0.0 && v <= 1e6
+                    }
                     _ => false,
                 },
                 _ => false,
@@ -341,6 +378,20 @@ impl ServoConfig {
                     "euler" => Method::Euler,
                     "rk4" => Method::Rk4,
                     "implicit" => Method::Implicit,
+                    _ => return bad(),
+                }
+            }
+            "plant.cylinder" => {
+                s.cylinder = match v {
+                    "load-pressure" => Cylinder::LoadPressure,
+                    "two-chamber" => Cylinder::TwoChamber,
+                    _ => return bad(),
+                }
+            }
+            "plant.volume" => {
+                s.volume_constant = match v {
+                    "varying" => false,
+                    "constant" => true,
                     _ => return bad(),
                 }
             }
@@ -436,6 +487,7 @@ impl ServoConfig {
             ("sim", "save_every") => Some(self.sim.save_every as f64),
             ("sim", "control_period") => Some(self.sim.control_period),
             ("sim", "t_skip") => Some(self.sim.t_skip),
+            ("sim", "delay") => Some(self.structure.delay as f64),
             _ => None,
         }
     }
@@ -474,7 +526,8 @@ impl ServoConfig {
                 let (lower, upper) = if integer {
                     let lo = (0..3).map(f64::from).find(|&v| accepts(&key, v));
                     let lo = lo.unwrap_or(f64::NAN);
-                    let up = if accepts(&key, lo + 2.0) {
+                    // a delay needs a control period, which the paper's structure has not
+                    let up = if key == "sim.delay" || accepts(&key, lo + 2.0) {
                         f64::INFINITY
                     } else {
                         lo + 1.0
@@ -516,10 +569,17 @@ impl ServoConfig {
         };
         let p = &self.plant;
         for (k, v) in p.values() {
-            if v.is_nan() || (v.is_infinite() && k != "u_max") {
+            let inf_ok = match k {
+                "u_max" | "xv_max" => v > 0.0,
+                "x_max" => v > 0.0,
+                "x_min" => v < 0.0,
+                _ => false,
+            };
+            if v.is_nan() || (v.is_infinite() && !inf_ok) {
                 return Err(format!("plant.{k} = {v}: must be a finite number"));
             }
         }
+        self.validate_lab_plant()?;
         for (k, v) in [
             ("m", p.m),
             ("ap", p.ap),
@@ -597,6 +657,7 @@ impl ServoConfig {
         }
         nonneg("noise.position_std", self.noise.position_std)?;
         nonneg("noise.position_bound", self.noise.position_bound)?;
+        nonneg("noise.position_quant", self.noise.position_quant)?;
         if self.structure.reference == RefKind::SmoothStep {
             pos("reference.duration", self.reference.duration)?;
         }
@@ -623,6 +684,12 @@ impl ServoConfig {
                 ));
             }
         }
+        if self.structure.delay > 0 && s.control_period <= 0.0 {
+            return Err(format!(
+                "sim.delay = {}: a delay counts control periods; set sim.control_period > 0",
+                self.structure.delay
+            ));
+        }
         let mut tables = vec![];
         if self.structure.reference == RefKind::Filtered {
             tables.push(("reference.table", &self.structure.reference_table));
@@ -638,6 +705,127 @@ impl ServoConfig {
                 return Err(format!(
                     "{k}: breakpoint t = {t} is not on the time grid i·dt (dt = {}); move it or change sim.dt",
                     s.dt
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Plant<f64> {
+    /// The two-chamber keys with their derived defaults filled in (docs/model.md):
+    /// (aa, ab, va0, vb0, pa0, pb0).
+    pub fn chambers(&self) -> (f64, f64, f64, f64, f64, f64) {
+        let or = |v: f64, d: f64| if v > 0.0 { v } else { d };
+        let aa = or(self.aa, self.ap);
+        let ab = or(self.ab, self.ap);
+        let va0 = or(self.va0, 0.5 * self.vt);
+        let vb0 = or(self.vb0, 0.5 * self.vt);
+        let pb0 = if self.pb0 >= 0.0 {
+            self.pb0
+        } else {
+            0.5 * self.ps
+        };
+        let pa0 = if self.pa0 >= 0.0 {
+            self.pa0
+        } else {
+            ab / aa * pb0
+        };
+        (aa, ab, va0, vb0, pa0, pb0)
+    }
+}
+
+impl ServoConfig {
+    /// Checks of the richer plant's keys (two-chamber cylinder, friction, valve, stops).
+    fn validate_lab_plant(&self) -> Result<(), String> {
+        let p = &self.plant;
+        let key = |k: &str, v: f64, ok: bool, what: &str| -> Result<(), String> {
+            if ok {
+                Ok(())
+            } else {
+                Err(format!("plant.{k} = {v}: {what}"))
+            }
+        };
+        for (k, v) in [
+            ("aa", p.aa),
+            ("ab", p.ab),
+            ("va0", p.va0),
+            ("vb0", p.vb0),
+            ("pt", p.pt),
+            ("cil", p.cil),
+            ("cel", p.cel),
+            ("fc", p.fc),
+            ("fs", p.fs),
+            ("valve_wn", p.valve_wn),
+            ("stop_k", p.stop_k),
+            ("stop_b", p.stop_b),
+        ] {
+            key(k, v, v >= 0.0, "must be >= 0")?;
+        }
+        for (k, v) in [
+            ("vs", p.vs),
+            ("v_eps", p.v_eps),
+            ("valve_zeta", p.valve_zeta),
+            ("xv_max", p.xv_max),
+            ("stop_delta", p.stop_delta),
+        ] {
+            key(k, v, v > 0.0, "must be > 0")?;
+        }
+        if p.valve_wn > 0.0 && p.valve_tau > 0.0 {
+            return Err(format!(
+                "plant.valve_wn = {}: the second-order valve excludes plant.valve_tau = {} (set one of them to 0)",
+                p.valve_wn, p.valve_tau
+            ));
+        }
+        if p.x_min >= p.x_max {
+            return Err(format!(
+                "plant.x_min = {}: must be below plant.x_max = {}",
+                p.x_min, p.x_max
+            ));
+        }
+        if self.structure.cylinder == Cylinder::TwoChamber {
+            if self.structure.supply == SupplyModel::Pump {
+                return Err(
+                    "plant.cylinder = \"two-chamber\": not available with model = \"pump-fed\" (the supply model meters one load flow)"
+                        .into(),
+                );
+            }
+            let (aa, ab, va0, vb0, pa0, pb0) = p.chambers();
+            key(
+                "pt",
+                p.pt,
+                p.pt < p.ps,
+                "the tank pressure must be below plant.ps",
+            )?;
+            if !self.structure.volume_constant {
+                if p.x_max.is_finite() && vb0 - ab * p.x_max <= 0.0 {
+                    return Err(format!(
+                        "plant.x_max = {}: the rod-side volume vb0 − ab·x_max = {:.3e} m³ must stay > 0 up to the stop",
+                        p.x_max,
+                        vb0 - ab * p.x_max
+                    ));
+                }
+                if p.x_min.is_finite() && va0 + aa * p.x_min <= 0.0 {
+                    return Err(format!(
+                        "plant.x_min = {}: the cap-side volume va0 + aa·x_min = {:.3e} m³ must stay > 0 down to the stop",
+                        p.x_min,
+                        va0 + aa * p.x_min
+                    ));
+                }
+                let (va, vb) = (va0 + aa * p.x0_1, vb0 - ab * p.x0_1);
+                if va <= 0.0 || vb <= 0.0 {
+                    return Err(format!(
+                        "plant.x0 = [{}, ..]: a chamber volume at the start is <= 0 (VA = {va:.3e}, VB = {vb:.3e} m³)",
+                        p.x0_1
+                    ));
+                }
+            }
+            let load = pa0 - ab / aa * pb0;
+            // 0 is x0 left out
+            if p.x0_3 != 0.0 && (p.x0_3 - load).abs() > 1e-9 * p.ps.abs().max(1.0) {
+                return Err(format!(
+                    "plant.x0 = [.., .., {}]: with the two-chamber cylinder the load pressure at the start is pa0 − (ab/aa)·pb0 = {load}; set x0's third entry to it or to 0",
+                    p.x0_3
                 ));
             }
         }

@@ -62,11 +62,22 @@ SERVO_SCHEMA: dict[str, Any] = {
         "method": Text("rk4", ("euler", "rk4", "implicit")),
         "save_every": Num(10, gt=0, integer=True), "control_period": Num(0.0, ge=0),
         "t_skip": Num(0.5, ge=0),
+        "delay": Num(0, ge=0, integer=True),
         # run even when the step-size guidance (ehpy.guidance) finds dt unstable
         "force": Bool(False),
     },
     "plant": {**PLANT_MODEL, "u_max": Num(math.inf, gt=0, inf=True), "valve_tau": Num(0.0, ge=0),
-              "x0": Vec([0.0, 0.0, 0.0])},
+              "x0": Vec([0.0, 0.0, 0.0]),
+              # the richer plant labs have (docs/model.md "Plants labs have"); each off by default
+              "cylinder": Text("load-pressure", ("load-pressure", "two-chamber")),
+              "volume": Text("varying", ("varying", "constant")),
+              "aa": Num(0.0, ge=0), "ab": Num(0.0, ge=0), "va0": Num(0.0, ge=0), "vb0": Num(0.0, ge=0),
+              "pt": Num(0.0, ge=0), "cil": Num(1.65815e-14, ge=0), "cel": Num(1.66e-14, ge=0),
+              "pa0": Num(-1.0), "pb0": Num(-1.0),
+              "fc": Num(0.0, ge=0), "fs": Num(0.0, ge=0), "vs": Num(1e-3, gt=0), "v_eps": Num(1e-4, gt=0),
+              "valve_wn": Num(0.0, ge=0), "valve_zeta": Num(0.7, gt=0), "xv_max": Num(math.inf, gt=0, inf=True),
+              "x_min": Num(-math.inf, inf=True, neg_inf=True), "x_max": Num(math.inf, inf=True, neg_inf=True),
+              "stop_k": Num(1e9, ge=0), "stop_b": Num(1e5, ge=0), "stop_delta": Num(1e-4, gt=0)},
     "controller": {
         "kind": Text("backstepping-dob", ("backstepping-dob", "backstepping", "pid", "none")),
         "k1": Num(350.0, ge=0), "k2": Num(1700.0, ge=0), "k3": Num(130.0, ge=0), "l0": Num(1490.0, ge=0),
@@ -85,7 +96,7 @@ SERVO_SCHEMA: dict[str, Any] = {
     },
     "disturbance": {**SIGNAL, "offset": Num(200.0), "amplitude": Num(100.0)},
     "flow_disturbance": dict(SIGNAL),
-    "noise": {"position_std": Num(0.0, ge=0), "position_bound": Num(0.0, ge=0),
+    "noise": {"position_std": Num(0.0, ge=0), "position_bound": Num(0.0, ge=0), "position_quant": Num(0.0, ge=0),
               "seed": Num(0, ge=0, integer=True)},
     "pump": {"c2": Num(1e-3 / 12e6, gt=0), "vs": Num(1e-3, ge=0), "beta": Num(1.8e9, gt=0),
              "q_scale": Num(1.0, ge=0), "flow": Tbl("q", {"t": [0.0], "q": [1e-3]})},
@@ -93,7 +104,10 @@ SERVO_SCHEMA: dict[str, Any] = {
 
 # keys that only Python reads (never sent to the Rust core)
 PYTHON_KEYS = ("sim.force",)
-TEXT_KEYS = ("model", "sim.method", "controller.kind", "controller.velocity", "controller.supply", "reference.kind")
+TEXT_KEYS = ("model", "sim.method", "controller.kind", "controller.velocity", "controller.supply", "reference.kind",
+             "plant.cylinder", "plant.volume")
+# the two-chamber cylinder's chamber pressures: signals of that cylinder only
+CHAMBER_SIGNALS = ("pa", "pb")
 TABLE_KEYS = {"reference.table": "y", "controller.u": "u", "pump.flow": "q"}
 
 
@@ -185,7 +199,8 @@ class ServoModel(Model):
         numbers, texts, tables = sc.core_args()
         out = simulate_servo_batch(numbers, texts, tables, [], np.zeros((1, 0)), True, 1)
         traj = out["traj"][0]
-        signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS)}
+        names = self.signal_names(sc.resolved)
+        signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS) if name in names}
         row = out["metrics"][0]
         metrics = {name: float(row[i]) for i, name in enumerate(SERVO_METRICS)}
         return Result(out["t"], signals, metrics, int(metrics["status"]), sc.to_toml(), sc.model, self.statuses)
@@ -211,7 +226,8 @@ class ServoModel(Model):
         return list(SERVO_METRICS)
 
     def signal_names(self, resolved: Mapping[str, Any]) -> list[str]:
-        return list(SERVO_SIGNALS)
+        two = resolved.get("plant", {}).get("cylinder") == "two-chamber"
+        return [s for s in SERVO_SIGNALS if two or s not in CHAMBER_SIGNALS]
 
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         numbers, texts, tables = sc.core_args()

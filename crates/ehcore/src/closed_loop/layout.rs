@@ -23,15 +23,21 @@ pub mod ix {
     pub const F0: usize = 10;
     pub const PI: usize = 14;
     pub const PD: usize = 15;
+    /// rod-side pressure pB of the two-chamber cylinder (X3 then holds the cap side pA)
+    pub const PB: usize = 16;
+    /// spool velocity of the second-order valve
+    pub const XVD: usize = 17;
 }
-pub const NX: usize = 16;
+pub const NX: usize = 18;
 /// Observer and controller states: updated by Euler at the control period when sampled.
 pub(crate) const CTRL_STATES: [usize; 7] = [ix::Z0, ix::Z1, ix::Z2, ix::P, ix::R, ix::PI, ix::PD];
 
 /// Signals stored per saved sample, in this order (t is shared and stored apart).
-pub const SIGNALS: [&str; 16] = [
+/// `pa`, `pb` are the two-chamber cylinder's chamber pressures (NaN with the load-pressure
+/// cylinder, whose x3 is then the only pressure).
+pub const SIGNALS: [&str; 18] = [
     "x1", "x2", "x3", "xv", "yd", "e", "u", "v_hat", "d", "d_hat", "d3_hat", "V1", "V2", "V3",
-    "ps", "qs",
+    "ps", "qs", "pa", "pb",
 ];
 
 pub type X<const L: usize> = [V<L>; NX];
@@ -50,6 +56,13 @@ pub(crate) fn active_set(f: &Flags, pump_volume: bool) -> ([usize; NX], usize) {
     let backstepping_dob = f.kind == ControllerKind::BacksteppingDob;
     if f.lag {
         push(ix::XV);
+    }
+    if f.valve2 {
+        push(ix::XV);
+        push(ix::XVD);
+    }
+    if f.two_chamber {
+        push(ix::PB);
     }
     if f.order2 {
         push(ix::Z2);
@@ -82,7 +95,17 @@ impl<const L: usize> Group<L> {
         x[ix::X1] = p.x0_1;
         x[ix::X2] = p.x0_2;
         x[ix::X3] = p.x0_3;
-        x[ix::Z0] = p.x0_1;
+        let mut x3_load = p.x0_3;
+        if self.flags.two_chamber {
+            x[ix::X3] = self.k.pa0;
+            x[ix::PB] = self.k.pb0;
+            x3_load = self.load_pressure(&x);
+        }
+        x[ix::Z0] = if self.flags.quant {
+            self.quantise(p.x0_1)
+        } else {
+            p.x0_1
+        };
         let v0 = if self.s.measured_velocity {
             p.x0_2
         } else {
@@ -90,7 +113,7 @@ impl<const L: usize> Group<L> {
         };
         // d̂(0) = 0 and D̂3(0) = 0
         x[ix::P] = self.gains.l0 * self.model.m * v0;
-        x[ix::R] = -self.gains.l3 * p.x0_3;
+        x[ix::R] = -self.gains.l3 * x3_load;
         if self.s.supply == SupplyModel::Pump {
             let q0 = self.pump.q_scale * self.s.pump_flow.eval(0.0);
             x[ix::PS] = supply::supply_pressure(p, self.pump.c2, q0, V::splat(0.0), p.x0_3);

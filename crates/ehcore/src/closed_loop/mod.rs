@@ -10,6 +10,7 @@
 //! - [`variants`]: the structures compiled with constant flags, and the SIMD builds.
 
 pub mod exo;
+pub mod lab;
 pub mod layout;
 pub mod rhs;
 pub mod run;
@@ -49,6 +50,12 @@ struct Derived<const L: usize> {
     inv_tau: V<L>,
     pid: Pid<L>,
     vs_ratio: V<L>,
+    /// the richer plant (docs/model.md): two-chamber areas, volumes, initial pressures
+    lab: lab::Lab<L>,
+    pa0: V<L>,
+    pb0: V<L>,
+    /// positive where the spool has neither second-order dynamics nor a stroke limit
+    plain_valve: V<L>,
 }
 
 pub struct Group<const L: usize> {
@@ -118,6 +125,17 @@ impl<const L: usize> Group<L> {
                 aw: V::select_pos(gains.ki, gains.kaw / gains.ki, V::splat(0.0)),
             },
             vs_ratio: V::select_pos(pump.vs, pump.beta / pump.vs, V::splat(0.0)),
+            lab: lab::Lab::new(cfgs.map(|c| &c.plant)),
+            pa0: V(core::array::from_fn(|i| cfgs[i].plant.chambers().4)),
+            pb0: V(core::array::from_fn(|i| cfgs[i].plant.chambers().5)),
+            plain_valve: V(core::array::from_fn(|i| {
+                let p = &cfgs[i].plant;
+                if p.valve_wn > 0.0 || p.xv_max.is_finite() {
+                    -1.0
+                } else {
+                    1.0
+                }
+            })),
         };
         let flags = Flags::of(&cfgs, &s);
         let pump_volume = cfgs.iter().any(|c| c.pump.vs > 0.0);

@@ -181,7 +181,8 @@ impl<const L: usize> Group<L> {
         let p = &self.plant;
         let k = &self.k;
         let zero = V::splat(0.0);
-        let x3 = x[ix::X3];
+        // the load pressure (what the controller sees); with two chambers x[X3] is pA
+        let x3 = self.seen_pressure::<FAST>(x);
         let pump = f.pump;
         let q_pump = if pump {
             self.pump.q_scale * Self::table(&self.s.pump_flow, t, left)
@@ -199,7 +200,8 @@ impl<const L: usize> Group<L> {
                 } else {
                     zero
                 };
-                self.controller::<FAST>(t, left, x[ix::X1] + noise, x3, ps_meas, x, &sig.refs, dx)
+                let y = self.measure::<FAST>(x[ix::X1], noise);
+                self.controller::<FAST>(t, left, y, x3, ps_meas, x, &sig.refs, dx)
             }
         };
         if f.filtered {
@@ -217,13 +219,51 @@ impl<const L: usize> Group<L> {
         let xv = if f.lag {
             dx[ix::XV] = (xv_cmd - xv_state) * k.inv_tau;
             V::select_pos(p.valve_tau, xv_state, xv_cmd)
+        } else if f.valve2 {
+            self.spool2(xv_cmd, x, dx)
         } else {
             xv_cmd
         };
+        let xv = if f.xv_lim { xv.sat(p.xv_max) } else { xv };
         let ps = self.supply(pump, q_pump, xv, x);
         let x2 = x[ix::X2];
         dx[ix::X1] = x2;
+        let fx = if f.friction || f.stops {
+            self.extra_force::<FAST>(x[ix::X1], x2)
+        } else {
+            zero
+        };
+        if f.two_chamber {
+            let (acc, dpa, dpb) = self.two_chamber(x, xv, ps, sig.d, sig.qd, fx);
+            dx[ix::X2] = acc;
+            dx[ix::X3] = dpa;
+            dx[ix::PB] = dpb;
+            let dx3 = Slope {
+                rest: dpa,
+                coef: zero,
+                root: zero,
+            };
+            return if AUX {
+                Aux {
+                    ctl: Ctl { u: u_s, ..ctl },
+                    refs: sig.refs,
+                    d: sig.d,
+                    xv,
+                    ps,
+                    qs: zero,
+                    dx3,
+                }
+            } else {
+                Aux {
+                    dx3,
+                    ..Aux::default()
+                }
+            };
+        }
         dx[ix::X2] = cylinder::acceleration(p.ap, p.k, p.b, k.inv_mp, [x[ix::X1], x2, x3], sig.d);
+        if f.friction || f.stops {
+            dx[ix::X2] = dx[ix::X2] + fx * k.inv_mp;
+        }
         let backstepping = matches!(
             f.kind,
             ControllerKind::BacksteppingDob | ControllerKind::Backstepping
@@ -232,8 +272,11 @@ impl<const L: usize> Group<L> {
         // the flow term c4·Cd·w·xv·ssqrt(head/ρ) (docs/model.md) from the spool position; computed
         // only where it is used (no closure: one left out of line makes the compiler keep
         // every field of the law's output)
-        let general = if !direct || f.lag || f.sat {
-            let xv = if !direct {
+        let lab_valve = f.valve2 || f.xv_lim;
+        let general = if !direct || f.lag || f.sat || lab_valve {
+            let xv = if !direct || lab_valve {
+                // the spool as it is (for the lanes that leave the law's form the same bits as
+                // the shortcut below)
                 xv
             } else {
                 // the lanes that leave the law's form: the spool state where it lags, else the
@@ -247,7 +290,11 @@ impl<const L: usize> Group<L> {
                 }
             };
             // without spool lag sgn(xv) = sgn(u), known a few operations earlier
-            let dir = if f.lag || pump || direct { xv } else { ctl.u };
+            let dir = if f.lag || pump || direct || f.valve2 || f.xv_lim {
+                xv
+            } else {
+                ctl.u
+            };
             let root = if pump || L > 1 {
                 valve::root(ps, dir, x3, k.inv_rho_p)
             } else {
@@ -282,13 +329,18 @@ impl<const L: usize> Group<L> {
             } else {
                 valve::law_flow(kp, ctl.phi_g, ps, x3, k.inv_rho_p, ctl.head)
             };
-            if f.lag || f.sat {
+            if f.lag || f.sat || lab_valve {
                 // the law's form where the spool follows u without lag and |u| ≤ u_max
                 let within = V::select_pos(
                     k.no_lag,
                     k.u_max2 * ctl.head - ctl.phi_g * ctl.phi_g,
                     V::splat(-1.0),
                 );
+                let within = if lab_valve {
+                    V::select_pos(k.plain_valve, within, V::splat(-1.0))
+                } else {
+                    within
+                };
                 (
                     V::select_pos(within, c, general.0),
                     V::select_pos(within, r, general.1),

@@ -94,10 +94,13 @@ impl<const L: usize> Group<L> {
     /// V1, V2, V3 (docs/model.md) from the true states and the true d.
     #[inline(always)]
     pub fn lyapunov(&self, x: &X<L>, a: &Aux<L>) -> [V<L>; 3] {
-        let (z1, z2, z3) = self
-            .k
-            .law
-            .errors(&a.refs, x[ix::X1], x[ix::X2], x[ix::X3], a.ctl.d_hat);
+        let (z1, z2, z3) = self.k.law.errors(
+            &a.refs,
+            x[ix::X1],
+            x[ix::X2],
+            self.seen_pressure::<0>(x),
+            a.ctl.d_hat,
+        );
         let dt = a.d - a.ctl.d_hat;
         let v1 = 0.5 * z1 * z1;
         let v2 = v1 + 0.5 * (z2 * z2 + dt * dt);
@@ -115,6 +118,10 @@ impl<const L: usize> Group<L> {
         let f = self.fl::<FAST>();
         let sim = &self.sim;
         let (dt, n, se) = (sim.dt, sim.n_steps(), sim.save_every);
+        // the measurements of the last `delay` + 1 samples (y, x3, ps, x2), oldest first read
+        let n_delay = if f.delay { self.s.delay + 1 } else { 1 };
+        let mut past = vec![[V::<L>::splat(0.0); 4]; n_delay];
+        let mut n_samples = 0usize;
         let nsave = sim.n_saved();
         let ns = SIGNALS.len();
         let keep = !traj.is_empty();
@@ -170,8 +177,9 @@ impl<const L: usize> Group<L> {
                     let p = &self.plant;
                     let typical = match j {
                         ix::X1 | ix::X2 => newton_scale::MOTION,
-                        ix::X3 | ix::PS => p.ps.0[l],
+                        ix::X3 | ix::PS | ix::PB => p.ps.0[l],
                         ix::XV => p.kv.0[l],
+                        ix::XVD => p.kv.0[l] * p.valve_wn.0[l],
                         ix::P => {
                             self.gains.l0.0[l] * self.model.m.0[l] * newton_scale::MOTION
                                 + newton_scale::FORCE_DOB
@@ -215,16 +223,24 @@ impl<const L: usize> Group<L> {
                     // discrete controller: u_k from the estimates at t_k, then Euler on them
                     let ps_meas = if f.pump { x[ix::PS] } else { self.plant.ps };
                     let mut d = z;
-                    held = self.controller::<FAST>(
-                        t,
-                        false,
-                        x[ix::X1] + noise,
-                        x[ix::X3],
-                        ps_meas,
-                        &x,
-                        &s0.refs,
-                        &mut d,
-                    );
+                    let y = self.measure::<FAST>(x[ix::X1], noise);
+                    let x3 = self.seen_pressure::<FAST>(&x);
+                    held = if f.delay {
+                        // a DSP's pipeline: the law sees the samples of `delay` periods ago
+                        // (the first sample stands in for those before it)
+                        let now = [y, x3, ps_meas, x[ix::X2]];
+                        if n_samples == 0 {
+                            past.iter_mut().for_each(|p| *p = now);
+                        }
+                        past[n_samples % n_delay] = now;
+                        let [y, x3, ps_meas, x2] = past[(n_samples + 1) % n_delay];
+                        let mut xc = x;
+                        xc[ix::X2] = x2;
+                        self.controller::<FAST>(t, false, y, x3, ps_meas, &xc, &s0.refs, &mut d)
+                    } else {
+                        self.controller::<FAST>(t, false, y, x3, ps_meas, &x, &s0.refs, &mut d)
+                    };
+                    n_samples += 1;
                     let tc = sim.control_period;
                     for j in CTRL_STATES {
                         x[j] = x[j] + tc * d[j];
@@ -238,8 +254,19 @@ impl<const L: usize> Group<L> {
             // record the grid point; v·0 is NaN exactly when v is not finite, so one sum of
             // such products tests every watched value at once
             let z0 = V::splat(0.0);
-            let probe =
+            let mut probe =
                 (x[ix::X1] * z0 + x[ix::X2] * z0) + (x[ix::X3] * z0 + aux.ctl.u * z0) + aux.ps * z0;
+            let x3 = self.seen_pressure::<FAST>(&x);
+            let lab = if f.two_chamber {
+                probe = probe + x[ix::PB] * z0;
+                Some((
+                    self.volumes(x[ix::X1]),
+                    self.plant.pt - 0.05 * aux.ps,
+                    1.05 * aux.ps,
+                ))
+            } else {
+                None
+            };
             for l in 0..L {
                 if !alive[l] {
                     continue;
@@ -252,14 +279,30 @@ impl<const L: usize> Group<L> {
                     };
                     continue;
                 }
-                if x[ix::X3].0[l].abs() > aux.ps.0[l].abs() && out[l].status == Status::Ok.code() {
+                if let Some(((va, vb), lo, hi)) = lab {
+                    if va.0[l] <= 0.0 || vb.0[l] <= 0.0 {
+                        // a chamber emptied: the model has no meaning past here
+                        alive[l] = false;
+                        out[l] = Outcome {
+                            status: Status::NonFinite.code(),
+                            t_stop: t,
+                        };
+                        continue;
+                    }
+                    let (pa, pb) = (x[ix::X3].0[l], x[ix::PB].0[l]);
+                    let (lo, hi) = (lo.0[l], hi.0[l]);
+                    let out_of = pa < lo || pa > hi || pb < lo || pb > hi;
+                    if out_of && out[l].status == Status::Ok.code() {
+                        out[l].status = Status::PressureRange.code();
+                    }
+                } else if x3.0[l].abs() > aux.ps.0[l].abs() && out[l].status == Status::Ok.code() {
                     out[l].status = Status::PressureRange.code();
                 }
             }
             let e = x[ix::X1] - aux.refs.yd;
             if i >= skip_from {
                 let ps_inv = if f.pump { 1.0 / aux.ps } else { inv_ps };
-                acc.add(e, &aux, x[ix::X2], x[ix::X3], ps_inv);
+                acc.add(e, &aux, x[ix::X2], x3, ps_inv);
             }
             // countdowns instead of i % n: an integer division per step costs more than the record
             let save_now = save_count == 0;
@@ -275,10 +318,15 @@ impl<const L: usize> Group<L> {
                 let kk = saved;
                 saved += 1;
                 let [v1, v2, v3] = self.lyapunov(&x, &aux);
-                let sig: [V<L>; 16] = [
+                let (pa, pb) = if f.two_chamber {
+                    (x[ix::X3], x[ix::PB])
+                } else {
+                    (V::splat(f64::NAN), V::splat(f64::NAN))
+                };
+                let sig: [V<L>; SIGNALS.len()] = [
                     x[ix::X1],
                     x[ix::X2],
-                    x[ix::X3],
+                    x3,
                     aux.xv,
                     aux.refs.yd,
                     e,
@@ -292,6 +340,8 @@ impl<const L: usize> Group<L> {
                     v3,
                     aux.ps,
                     aux.qs,
+                    pa,
+                    pb,
                 ];
                 for l in 0..L {
                     if alive[l] {

@@ -2,7 +2,9 @@
 //! step loop.
 
 use super::{Group, Outcome};
-use crate::config::{ControllerKind, Disturbance, RefKind, ServoConfig, Structure, SupplyModel};
+use crate::config::{
+    ControllerKind, Cylinder, Disturbance, RefKind, ServoConfig, Structure, SupplyModel,
+};
 use std::sync::atomic::AtomicBool;
 
 /// The structural choices the step loop branches on. `Flags::FAST` is the paper's structure
@@ -24,6 +26,15 @@ pub(crate) struct Flags {
     pub(crate) fdist: bool,
     /// a control period: the law is held between samples
     pub(crate) sampled: bool,
+    /// the richer plant (docs/model.md): two-chamber cylinder, Stribeck friction, second-order
+    /// valve, spool stroke limit, end stops, quantised position, delayed measurements
+    pub(crate) two_chamber: bool,
+    pub(crate) friction: bool,
+    pub(crate) valve2: bool,
+    pub(crate) xv_lim: bool,
+    pub(crate) stops: bool,
+    pub(crate) quant: bool,
+    pub(crate) delay: bool,
 }
 
 impl Flags {
@@ -51,6 +62,15 @@ impl Flags {
             sat: cfgs.iter().any(|c| c.plant.u_max.is_finite()),
             fdist: fdist_on,
             sampled: cfgs[0].sim.control_steps() > 0,
+            two_chamber: s.cylinder == Cylinder::TwoChamber,
+            friction: cfgs.iter().any(|c| c.plant.fc != 0.0 || c.plant.fs != 0.0),
+            valve2: cfgs.iter().any(|c| c.plant.valve_wn > 0.0),
+            xv_lim: cfgs.iter().any(|c| c.plant.xv_max.is_finite()),
+            stops: cfgs
+                .iter()
+                .any(|c| c.plant.x_min.is_finite() || c.plant.x_max.is_finite()),
+            quant: cfgs.iter().any(|c| c.noise.position_quant > 0.0),
+            delay: s.delay > 0 && cfgs[0].sim.control_steps() > 0,
         }
     }
     const FAST: Flags = Flags {
@@ -65,6 +85,13 @@ impl Flags {
         sat: false,
         fdist: false,
         sampled: false,
+        two_chamber: false,
+        friction: false,
+        valve2: false,
+        xv_lim: false,
+        stops: false,
+        quant: false,
+        delay: false,
     };
     /// The paper's structure with an input limit, spool lag, or both (common studies), each
     /// compiled once more too.

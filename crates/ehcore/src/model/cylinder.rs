@@ -50,3 +50,31 @@ pub fn pressure_rate<const L: usize>(
 ) -> V<L> {
     c4 * (-ap * v - ctl * x3 + ql)
 }
+
+/// The two-chamber cylinder's pressure rates (docs/model.md):
+///
+/// ```text
+/// pA' = βe/VA·( QA − aa·x2 − cil·(pA − pB) − cel·pA − qd)
+/// pB' = βe/VB·(−QB + ab·x2 + cil·(pA − pB) − cel·pB + qd)
+/// ```
+///
+/// qd, the lumped flow disturbance, passes from A to B (a cross-port flow), so that the
+/// symmetric cylinder's pA − pB sees it as the load-pressure model's x3 does.
+#[inline(always)]
+pub fn chamber_rates<const L: usize>(
+    beta: V<L>,
+    vol: (V<L>, V<L>),
+    q: (V<L>, V<L>),
+    area: (V<L>, V<L>),
+    x2: V<L>,
+    p: (V<L>, V<L>),
+    leak: (V<L>, V<L>),
+    qd: V<L>,
+) -> (V<L>, V<L>) {
+    let ((va, vb), (qa, qb), (aa, ab), (pa, pb), (cil, cel)) = (vol, q, area, p, leak);
+    let qi = cil * (pa - pb);
+    (
+        beta / va * (qa - aa * x2 - qi - cel * pa - qd),
+        beta / vb * (-qb + ab * x2 + qi - cel * pb + qd),
+    )
+}

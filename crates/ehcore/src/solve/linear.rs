@@ -15,6 +15,7 @@ pub type Matrix = DMatrix<f64>;
 /// Names of the closed loop's state vector, in the order of [`closed_loop_rhs`].
 pub const STATES: [&str; NX] = [
     "x1", "x2", "x3", "xv", "z0", "z1", "z2", "p", "r", "ps", "f0", "f1", "f2", "f3", "pi", "pd",
+    "pb", "xvd",
 ];
 
 /// The guidance's options at load pressure `x3` and spool opening `xv`, with v̂ = x2 (the
