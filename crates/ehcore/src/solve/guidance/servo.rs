@@ -4,7 +4,9 @@
 use super::eigen::balanced_eigenvalues;
 use super::sampled::{largest_stable_period, sampled_loop_radius, SCAN_FROM, STEP};
 use super::{assess, Guidance, Mode, ModeKind, Verdict};
-use crate::config::{ControllerKind, Gains, Model, Plant, Pump, RefKind, ServoConfig, SupplyModel};
+use crate::config::{
+    ControllerKind, Cylinder, Gains, Model, Plant, Pump, RefKind, ServoConfig, SupplyModel,
+};
 use crate::model::valve;
 use nalgebra::{Complex, DMatrix, Matrix3};
 
@@ -352,11 +354,10 @@ pub fn servo_modes(plant: &Plant, model: &Model, g: &Gains, o: &ServoOptions) ->
 /// sampled-data loop it is ([`sampled_loop_radius`]).
 pub fn servo_guidance(c: &ServoConfig) -> Guidance {
     let o = ServoOptions::from_config(c);
-    let mut g = assess(
-        servo_modes(&c.plant, &c.model, &c.gains, &o),
-        c.sim.method,
-        c.sim.dt,
-    );
+    let mut modes = servo_modes(&c.plant, &c.model, &c.gains, &o);
+    modes.extend(lab_modes(c));
+    modes.sort_by(|a, b| b.magnitude().total_cmp(&a.magnitude()));
+    let mut g = assess(modes, c.sim.method, c.sim.dt);
     let t = o.control_period;
     if let Some(rho) = sampled_loop_radius(&c.plant, &c.model, &c.gains, &o, t) {
         let safe = largest_stable_period(&c.plant, &c.model, &c.gains, &o, t);
@@ -394,4 +395,50 @@ pub fn servo_guidance(c: &ServoConfig) -> Guidance {
         }
     }
     g
+}
+
+/// The richer plant's own fast modes (docs/model.md), integrated at dt whatever the control
+/// period: the friction's slope at rest, the end-stop contact, the second-order spool and the
+/// two-chamber oil column.
+pub fn lab_modes(c: &ServoConfig) -> Vec<Mode> {
+    let p = &c.plant;
+    let mut modes = Vec::new();
+    let f0 = p.fs.max(p.fc);
+    if f0 > 0.0 {
+        modes.push(Mode::real(
+            format!(
+                "friction slope at rest fs/(m·v_eps) (v_eps = {:.1e} m/s)",
+                p.v_eps
+            ),
+            -f0 / (p.m * p.v_eps),
+            None,
+        ));
+    }
+    if p.x_min.is_finite() || p.x_max.is_finite() {
+        let [l, _] = pair(-(p.b + p.stop_b) / p.m, 1.0 / p.m, -(p.k + p.stop_k), 0.0);
+        let name = format!(
+            "end-stop contact (stop_k = {:.1e} N/m, stop_b = {:.1e} N·s/m)",
+            p.stop_k, p.stop_b
+        );
+        modes.push(Mode::from_complex(name, l, None));
+    }
+    if p.valve_wn > 0.0 {
+        let (wn, z) = (p.valve_wn, p.valve_zeta);
+        let [l, _] = pair(0.0, 1.0, -wn * wn, -2.0 * z * wn);
+        let name = format!("servo valve (valve_wn = {wn:.0} rad/s, ζ = {z})");
+        modes.push(Mode::from_complex(name, l, None));
+    }
+    if c.structure.cylinder == Cylinder::TwoChamber {
+        let (aa, ab, va0, vb0, _, _) = p.chambers();
+        let kh = p.beta_e * (aa * aa / va0 + ab * ab / vb0);
+        let o = ServoOptions::from_config(c);
+        // damped as the load-pressure model's pressure pole (an estimate: the dt limit is set
+        // by the magnitude)
+        let d_open = pressure_pole(p, o.x3, o.xv);
+        let [l, _] = pair(-p.b / p.m, 1.0 / p.m, -kh, d_open);
+        let wh = (kh / p.m).sqrt();
+        let name = format!("two-chamber oil column βe·(aa²/va0 + ab²/vb0)/m (ω = {wh:.0} rad/s)");
+        modes.push(Mode::from_complex(name, l, None));
+    }
+    modes
 }
