@@ -103,6 +103,38 @@ pub fn coefficients(p: &Plant, x3: f64, xv: f64) -> (f64, f64) {
 /// The head floor of [`coefficients`], as a fraction of Ps (keeps Kc finite at a closed edge).
 const HEAD_FLOOR: f64 = 1e-6;
 
+/// The critically lapped four-edge valve's chamber flows (QA into A, QB out of B), each edge
+/// Cd·w·xv·ssqrt(2·Δp/ρ): xv ≥ 0 opens P→A and B→T, xv < 0 opens A→T and P→B.
+/// `cdw` = Cd·w, `two_rho` = 2/ρ.
+#[inline(always)]
+pub fn chamber_flows<const L: usize>(
+    cdw: V<L>,
+    xv: V<L>,
+    pa: V<L>,
+    pb: V<L>,
+    ps: V<L>,
+    pt: V<L>,
+    two_rho: V<L>,
+) -> (V<L>, V<L>) {
+    let s = xv.sgn1();
+    let ha = V::select_pos(s, ps - pa, pa - pt);
+    let hb = V::select_pos(s, pb - pt, ps - pb);
+    let q = cdw * xv;
+    (q * (ha * two_rho).ssqrt(), q * (hb * two_rho).ssqrt())
+}
+
+/// The second-order spool's acceleration xv'' = wn²·(kv·sat(u) − xv) − 2ζ·wn·xv'.
+#[inline(always)]
+pub fn spool_acceleration<const L: usize>(
+    wn2: V<L>,
+    two_zeta_wn: V<L>,
+    cmd: V<L>,
+    xv: V<L>,
+    xvd: V<L>,
+) -> V<L> {
+    wn2 * (cmd - xv) - two_zeta_wn * xvd
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -138,36 +170,4 @@ mod tests {
         }
         assert!(worst < 4e-16, "largest error {worst:e} of the flow's scale");
     }
-}
-
-/// The critically lapped four-edge valve's chamber flows (QA into A, QB out of B), each edge
-/// Cd·w·xv·ssqrt(2·Δp/ρ): xv ≥ 0 opens P→A and B→T, xv < 0 opens A→T and P→B.
-/// `cdw` = Cd·w, `two_rho` = 2/ρ.
-#[inline(always)]
-pub fn chamber_flows<const L: usize>(
-    cdw: V<L>,
-    xv: V<L>,
-    pa: V<L>,
-    pb: V<L>,
-    ps: V<L>,
-    pt: V<L>,
-    two_rho: V<L>,
-) -> (V<L>, V<L>) {
-    let s = xv.sgn1();
-    let ha = V::select_pos(s, ps - pa, pa - pt);
-    let hb = V::select_pos(s, pb - pt, ps - pb);
-    let q = cdw * xv;
-    (q * (ha * two_rho).ssqrt(), q * (hb * two_rho).ssqrt())
-}
-
-/// The second-order spool's acceleration xv'' = wn²·(kv·sat(u) − xv) − 2ζ·wn·xv'.
-#[inline(always)]
-pub fn spool_acceleration<const L: usize>(
-    wn2: V<L>,
-    two_zeta_wn: V<L>,
-    cmd: V<L>,
-    xv: V<L>,
-    xvd: V<L>,
-) -> V<L> {
-    wn2 * (cmd - xv) - two_zeta_wn * xvd
 }
