@@ -22,9 +22,34 @@ T_SKIP = 0.5
 WINDOW = (1.0, 1.2)  # where the pump-fed flow interruption acts
 
 
+# the lab servo without what the paper's model leaves out (its 10 kHz sampling, input limit
+# and stops kept), and each unmodelled effect alone (docs/model.md, "Plants labs have")
+LAB_IDEAL: dict[str, Any] = {"plant.cylinder": "load-pressure", "plant.fc": 0.0, "plant.fs": 0.0,
+                             "plant.valve_wn": 0.0, "noise.position_quant": 0.0, "sim.delay": 0}
+LAB_EFFECTS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "two_chamber": ("two-chamber cylinder (area ratio 0.59, varying volumes)", ("plant.cylinder",)),
+    "friction": ("Stribeck friction (fc = 60 N, fs = 90 N)", ("plant.fc", "plant.fs")),
+    "valve": ("servo valve of 150 Hz, ζ = 0.7", ("plant.valve_wn",)),
+    "quant": ("16-bit position sensor (q = 1.53 µm)", ("noise.position_quant",)),
+    "delay": ("one control period of delay", ("sim.delay",)),
+}
+LAB_L3 = 300.0
+
+
+def _lab_runs() -> list[tuple[str, str, dict[str, Any]]]:
+    out = []
+    for suffix, extra in (("", {}), ("_dob2", {"controller.l3": LAB_L3})):
+        out.append(("lab_ideal" + suffix, "lab-servo", {**LAB_IDEAL, **extra}))
+        for eff, (_, keys) in LAB_EFFECTS.items():
+            alone = {k: v for k, v in LAB_IDEAL.items() if k not in keys}
+            out.append((f"lab_{eff}{suffix}", "lab-servo", {**alone, **extra}))
+        out.append(("lab_all" + suffix, "lab-servo", dict(extra)))
+    return out
+
+
 def _runs() -> list[tuple[str, str, dict[str, Any]]]:
     """(name, built-in scenario, changes) of every run the report uses."""
-    return [
+    return _lab_runs() + [
         ("paper_dob", "paper", {}),
         ("paper_bs", "paper", {"controller.kind": "backstepping"}),
         ("paper_pid", "paper", {"controller.kind": "pid"}),
@@ -142,6 +167,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
       f"leaves as a {_fmt(p['pump_dob1']['steady_max_abs_e'])} m error and DOB 2 removes "
       f"({_fmt(p['pump_dob12']['steady_max_abs_e'])} m). A controller that divides by the measured supply "
       f"pressure instead of the nominal one removes nearly all of it ({_fmt(mp)} m).\n")
+    _lab_section(w, R, figs)
     w("## Corrections to the paper's equations (docs/model.md, Corrections to the paper)\n")
     for a_, b_ in [("eq (6) `−(Ap − m)ẏd`, `+ d̃`", "`+ m·ÿd`, `+ d̂`"),
                    ("eq (7) `z3 = x3 − ẏd − ÿd − α2`", "`z3 = x3 − α2`"),
@@ -155,6 +181,34 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
     w("")
     w(f"_{len(R)} runs in {elapsed:.1f} s._\n")
     return "\n".join(L)
+
+
+def _lab_section(w: Any, R: dict[str, Result], figs: dict[str, str]) -> None:
+    w("## The paper's controller on a lab servo\n")
+    w("The built-in `lab-servo` scenario: a single-rod cylinder (bore 25 mm, rod 16 mm), seal friction, a "
+      "150 Hz servo valve, ±50 mm stops, a 16-bit position sensor and a 10 kHz DSP with one period of delay "
+      "(typical catalogue values, docs/model.md \"Plants labs have\"). The controller keeps the paper's "
+      "load-pressure model fitted to the cylinder (ap = aa, vt = va0 + vb0) and sees the load pressure "
+      "pA − (ab/aa)·pB. The baseline is the same servo without the unmodelled effects (still sampled at "
+      "10 kHz); each row switches one effect on alone.\n")
+    if "lab" in figs:
+        w(f"![lab servo]({figs['lab']})\n")
+    w("| plant | rmse e, DOB 1 [m] | max abs e, DOB 1 [m] | rmse e, DOB 1 + 2 [m] | max abs e, DOB 1 + 2 [m] | status |")
+    w("|---|---|---|---|---|---|")
+    rows = [("ideal", "without the unmodelled effects")]
+    rows += [(k, v[0] + " alone") for k, v in LAB_EFFECTS.items()]
+    rows += [("all", "the lab servo (all effects)")]
+    for key, lab in rows:
+        a, b = R[f"lab_{key}"].metrics, R[f"lab_{key}_dob2"].metrics
+        w(f"| {lab} | {_fmt(a['rmse_e'])} | {_fmt(a['max_abs_e'])} | {_fmt(b['rmse_e'])} | "
+          f"{_fmt(b['max_abs_e'])} | {int(a['status'])}, {int(b['status'])} |")
+    w("")
+    ideal = R["lab_ideal"].metrics["rmse_e"]
+    worst = max(LAB_EFFECTS, key=lambda k: R[f"lab_{k}"].metrics["rmse_e"])
+    w(f"Alone, the {LAB_EFFECTS[worst][0]} costs the most: rmse {_fmt(R[f'lab_{worst}'].metrics['rmse_e'])} m "
+      f"against {_fmt(ideal)} m without the unmodelled effects (DOB 1 only). With every effect on, DOB 2 "
+      f"(l3 = {LAB_L3:g}) gives rmse {_fmt(R['lab_all_dob2'].metrics['rmse_e'])} m against "
+      f"{_fmt(R['lab_all'].metrics['rmse_e'])} m with DOB 1 alone.\n")
 
 
 def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = True) -> Path:
@@ -177,6 +231,7 @@ def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = Tru
         pump[key] = entry
     numbers: dict[str, Any] = {
         "metrics": {k: r.metrics for k, r in R.items() if S[k].model_impl.has_controller},
+        "lab_servo": {k: R[k].metrics for k in R if k.startswith("lab_")},
         "dob_improvement_max": R["paper_bs"].metrics["max_abs_e"] / a.metrics["max_abs_e"],
         "dob_improvement_rmse": R["paper_bs"].metrics["rmse_e"] / a.metrics["rmse_e"],
         "gamma": rep.gamma, "condition_holds": rep.holds, "ddmax": rep.ddmax, "theta": rep.theta,

@@ -140,4 +140,30 @@ def paper_figures(out: Path, R: Mapping[str, Result], bound: float, t_skip: floa
     put("control", "control.png", control)
     put("lyapunov", "lyapunov.png", lyap)
     put("pump", "pump_fed.png", pump)
+    if "lab_all" in R:
+        put("lab", "lab_servo.png", lambda: lab_servo_figure(R))
     return figs
+
+
+def lab_servo_figure(R: Mapping[str, Result]) -> Any:
+    """The paper's controller on the lab servo: tracking and error, DOB 1 only and DOB 1 + 2,
+    against the same servo without its unmodelled effects."""
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    a, b, i = R["lab_all"], R["lab_all_dob2"], R["lab_ideal"]
+    ax[0].plot(a.t, a["yd"] * 1e3, "k--", lw=1, label="reference $y_d$")
+    ax[0].plot(a.t, a["x1"] * 1e3, lw=1.2, label="lab servo, DOB 1")
+    ax[0].set_ylabel("position [mm]")
+    ax[0].legend(loc="upper right", fontsize=8)
+    for r, lab in ((i, "without the unmodelled effects, DOB 1"), (a, "lab servo, DOB 1"),
+                   (b, "lab servo, DOB 1 + DOB 2")):
+        ax[1].plot(r.t, r["e"] * 1e6, lw=0.9, label=lab)
+    ax[1].set_ylabel(r"error $x_1 - y_d$ [µm]")
+    ax[1].legend(loc="upper right", fontsize=8)
+    ax[2].plot(a.t, a["pa"] / 1e6, lw=1, label="$p_A$ (cap side)")
+    ax[2].plot(a.t, a["pb"] / 1e6, lw=1, label="$p_B$ (rod side)")
+    ax[2].set_ylabel("chamber pressure [MPa]")
+    ax[2].set_xlabel("time [s]")
+    ax[2].legend(loc="upper right", fontsize=8)
+    for x in ax:
+        x.grid(alpha=0.3)
+    return fig

@@ -25,7 +25,10 @@ from ..schema import did_you_mean
 from .distributions import Dist, _int, _parse_dist
 from .sampling import SAMPLERS, sample_unit
 
-CONTROLLERS = ("backstepping-dob", "backstepping", "pid", "none")
+CONTROLLERS = ("backstepping-dob", "backstepping-dob2", "backstepping", "pid", "none")
+# "backstepping-dob2": the paper's controller with DOB 2 on (controller.l3 of the scenario, or
+# DOB2_L3 where the scenario leaves it off)
+DOB2_L3 = 300.0
 
 
 KEEP = ("metrics", "trajectories")
@@ -309,7 +312,11 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
                       controllers=list(ctl), vary=vary, fixed=fixed, keep=keep, stride=stride, signals=signals,
                       envelope=envelope, plots=plots, chunk_size=chunk)
     for c in ctl:
-        spec_.scenarios[c] = sc.replace(**{"controller.kind": c}) if model.has_controller else sc
+        if model.has_controller and c == "backstepping-dob2":
+            l3 = sc.get("controller.l3") or DOB2_L3
+            spec_.scenarios[c] = sc.replace(**{"controller.kind": "backstepping-dob", "controller.l3": l3})
+        else:
+            spec_.scenarios[c] = sc.replace(**{"controller.kind": c}) if model.has_controller else sc
     spec_.tune = raw.get("tune")
     if "sensitivity" in raw:  # the method's design replaces the sampler (spec_.n becomes its rows)
         from . import sensitivity
