@@ -113,8 +113,13 @@ def test_dotted_and_nested_keys_are_the_same_study():
 
 def test_builtin_robustness_study_validates():
     spec = st.load_study("robustness")
-    assert spec.n == 200 and spec.sampler == "lhs" and spec.controllers == ["backstepping-dob", "backstepping"]
-    assert set(spec.keys) == {"plant.beta_e", "plant.m", "plant.ctl", "disturbance.amplitude"}
+    assert spec.n == 200 and spec.sampler == "lhs"
+    assert spec.controllers == ["backstepping-dob", "backstepping-dob2", "backstepping", "pid"]
+    assert set(spec.keys) == {"plant.kv", "plant.beta_e", "plant.m", "plant.cil", "plant.fc", "plant.fs",
+                              "disturbance.amplitude"}
+    # "backstepping-dob2" is the paper's controller with DOB 2 on
+    assert spec.scenarios["backstepping-dob2"].get("controller.l3") > 0
+    assert spec.scenarios["backstepping-dob"].get("controller.l3") == 0
     assert spec.scenario.get("sim.t_end") < 2.0
 
 
