@@ -216,8 +216,11 @@ class ServoModel(Model):
                 core[ck] = v
         out = simulate_servo_batch(numbers, texts, tables, list(core), columns(core, n), keep, threads,
                                    progress, None, int(first_index))
-        return BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], SERVO_METRICS,
-                           SERVO_SIGNALS)
+        names = self.signal_names(sc.resolved)
+        traj = out["traj"]
+        if traj is not None and len(names) < len(SERVO_SIGNALS):
+            traj = traj[:, [i for i, s in enumerate(SERVO_SIGNALS) if s in names]]
+        return BatchResult(overrides, out["metrics"], out["t"], traj, out["invalid"], SERVO_METRICS, tuple(names))
 
     def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
         return sorted([*SERVO_NUMERIC_KEYS, *(BOTH + k for k in PLANT_MODEL)])

@@ -33,8 +33,8 @@ pub const NX: usize = 18;
 pub(crate) const CTRL_STATES: [usize; 7] = [ix::Z0, ix::Z1, ix::Z2, ix::P, ix::R, ix::PI, ix::PD];
 
 /// Signals stored per saved sample, in this order (t is shared and stored apart).
-/// `pa`, `pb` are the two-chamber cylinder's chamber pressures (NaN with the load-pressure
-/// cylinder, whose x3 is then the only pressure).
+/// `pa`, `pb` are the two-chamber cylinder's chamber pressures (0 with the load-pressure
+/// cylinder, whose x3 is then the only pressure; the Python front drops them there).
 pub const SIGNALS: [&str; 18] = [
     "x1", "x2", "x3", "xv", "yd", "e", "u", "v_hat", "d", "d_hat", "d3_hat", "V1", "V2", "V3",
     "ps", "qs", "pa", "pb",

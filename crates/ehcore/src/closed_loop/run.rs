@@ -321,7 +321,7 @@ impl<const L: usize> Group<L> {
                 let (pa, pb) = if f.two_chamber {
                     (x[ix::X3], x[ix::PB])
                 } else {
-                    (V::splat(f64::NAN), V::splat(f64::NAN))
+                    (V::splat(0.0), V::splat(0.0))
                 };
                 let sig: [V<L>; SIGNALS.len()] = [
                     x[ix::X1],
