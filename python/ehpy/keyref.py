@@ -39,7 +39,7 @@ def flatten(family: str, schema: Mapping[str, Any], prefix: str = "") -> Iterato
 
 def _g(x: float) -> str:
     if isinstance(x, float) and math.isinf(x):
-        return "inf"
+        return "inf" if x > 0 else "-inf"
     return f"{x:g}"
 
 

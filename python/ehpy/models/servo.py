@@ -68,7 +68,8 @@ def core_num(key: str) -> Num:
     if integer and math.isfinite(upper):  # a small closed range reads as its choices
         return Num(int(default), integer=True, choices=tuple(range(int(lower), int(upper) + 1)))
     bound = FRONT_BOUNDS.get(key) or ({} if lower == -math.inf else {"ge" if inclusive else "gt": lower})
-    return Num(int(default) if integer else default, integer=integer, inf=default == math.inf, **bound)
+    return Num(int(default) if integer else default, integer=integer, inf=default == math.inf,
+               neg_inf=default == -math.inf, **bound)
 
 
 def _with_core(schema: dict[str, Any]) -> dict[str, Any]:
@@ -97,10 +98,17 @@ SERVO_SCHEMA: dict[str, Any] = _with_core({
         "method": Text("rk4", ("euler", "rk4", "implicit")),
         "save_every": CORE, "control_period": CORE,
         "t_skip": CORE,
+        "delay": CORE,
         # run even when the step-size guidance (ehpy.guidance) finds dt unstable
         "force": Bool(False),
     },
-    "plant": {**PLANT_MODEL, "u_max": CORE, "valve_tau": CORE, "x0": CORE},
+    "plant": {**PLANT_MODEL, "u_max": CORE, "valve_tau": CORE, "x0": CORE,
+              # the richer plant labs have (docs/model.md "Plants labs have"); each off by default
+              "cylinder": Text("load-pressure", ("load-pressure", "two-chamber")),
+              "volume": Text("varying", ("varying", "constant")),
+              **dict.fromkeys(("aa", "ab", "va0", "vb0", "pt", "cil", "cel", "pa0", "pb0", "fc", "fs", "vs",
+                               "v_eps", "valve_wn", "valve_zeta", "xv_max", "x_min", "x_max", "stop_k",
+                               "stop_b", "stop_delta"), CORE)},
     "controller": {
         "kind": Text("backstepping-dob", ("backstepping-dob", "backstepping", "pid", "none")),
         "k1": CORE, "k2": CORE, "k3": CORE, "l0": CORE,
@@ -119,14 +127,17 @@ SERVO_SCHEMA: dict[str, Any] = _with_core({
     },
     "disturbance": dict(SIGNAL),
     "flow_disturbance": dict(SIGNAL),
-    "noise": {"position_std": CORE, "position_bound": CORE, "seed": CORE},
+    "noise": {"position_std": CORE, "position_bound": CORE, "position_quant": CORE, "seed": CORE},
     "pump": {"c2": CORE, "vs": CORE, "beta": CORE, "q_scale": CORE, "flow": Tbl("q", {"t": [0.0], "q": [1e-3]})},
 })
 PLANT_MODEL = {k: SERVO_SCHEMA["plant"][k] for k in PLANT_MODEL}
 
 # keys that only Python reads (never sent to the Rust core)
 PYTHON_KEYS = ("sim.force",)
-TEXT_KEYS = ("model", "sim.method", "controller.kind", "controller.velocity", "controller.supply", "reference.kind")
+TEXT_KEYS = ("model", "sim.method", "controller.kind", "controller.velocity", "controller.supply", "reference.kind",
+             "plant.cylinder", "plant.volume")
+# the two-chamber cylinder's chamber pressures: signals of that cylinder only
+CHAMBER_SIGNALS = ("pa", "pb")
 TABLE_KEYS = {"reference.table": "y", "controller.u": "u", "pump.flow": "q"}
 
 
@@ -241,7 +252,8 @@ class ServoModel(Model):
         numbers, texts, tables = sc.core_args()
         out = simulate_servo_batch(numbers, texts, tables, [], np.zeros((1, 0)), True, 1)
         traj = out["traj"][0]
-        signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS)}
+        names = self.signal_names(sc.resolved)
+        signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS) if name in names}
         row = out["metrics"][0]
         metrics = {name: float(row[i]) for i, name in enumerate(SERVO_METRICS)}
         return Result(out["t"], signals, metrics, int(metrics["status"]), sc.to_toml(), sc.model, self.statuses)
@@ -257,8 +269,11 @@ class ServoModel(Model):
                 core[ck] = v
         out = simulate_servo_batch(numbers, texts, tables, list(core), columns(core, n), keep, threads,
                                    progress, None, int(first_index))
-        return BatchResult(overrides, out["metrics"], out["t"], out["traj"], out["invalid"], SERVO_METRICS,
-                           SERVO_SIGNALS)
+        names = self.signal_names(sc.resolved)
+        traj = out["traj"]
+        if traj is not None and len(names) < len(SERVO_SIGNALS):
+            traj = traj[:, [i for i, s in enumerate(SERVO_SIGNALS) if s in names]]
+        return BatchResult(overrides, out["metrics"], out["t"], traj, out["invalid"], SERVO_METRICS, tuple(names))
 
     def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
         return sorted([*SERVO_NUMERIC_KEYS, *(BOTH + k for k in PLANT_MODEL)])
@@ -267,7 +282,8 @@ class ServoModel(Model):
         return list(SERVO_METRICS)
 
     def signal_names(self, resolved: Mapping[str, Any]) -> list[str]:
-        return list(SERVO_SIGNALS)
+        two = resolved.get("plant", {}).get("cylinder") == "two-chamber"
+        return [s for s in SERVO_SIGNALS if two or s not in CHAMBER_SIGNALS]
 
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         numbers, texts, tables = sc.core_args()

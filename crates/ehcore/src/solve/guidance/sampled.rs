@@ -3,7 +3,7 @@
 //! the servo's verdict ([`servo_guidance`]), the continuous modes joined with that check.
 
 use super::eigen::{balance, balanced_eigenvalues};
-use super::servo::{servo_loop_matrix, servo_modes, Loop, ServoOptions};
+use super::servo::{lab_modes, servo_loop_matrix, servo_modes, Loop, ServoOptions};
 use super::{assess, Guidance, Verdict};
 use crate::config::{Gains, Model, Plant, ServoConfig};
 use nalgebra::DMatrix;
@@ -138,11 +138,10 @@ fn scan_up(t: f64, stable: impl Fn(f64) -> bool) -> Option<f64> {
 /// sampled-data loop it is ([`sampled_loop_radius`]).
 pub fn servo_guidance(c: &ServoConfig) -> Guidance {
     let o = ServoOptions::from_config(c);
-    let mut g = assess(
-        servo_modes(&c.plant, &c.model, &c.gains, &o),
-        c.sim.method,
-        c.sim.dt,
-    );
+    let mut modes = servo_modes(&c.plant, &c.model, &c.gains, &o);
+    modes.extend(lab_modes(c));
+    modes.sort_by(|a, b| b.magnitude().total_cmp(&a.magnitude()));
+    let mut g = assess(modes, c.sim.method, c.sim.dt);
     let t = o.control_period;
     if let Some(rho) = sampled_loop_radius(&c.plant, &c.model, &c.gains, &o, t) {
         let safe = largest_stable_period(&c.plant, &c.model, &c.gains, &o, t);
