@@ -308,3 +308,19 @@ def test_dask_workers_load_the_law_by_path(tmp_path):
         remote = st.run_study(f, out=tmp_path / "remote", progress=False, chunk_size=2,
                               client=cluster.scheduler_address).metrics
     pd.testing.assert_frame_equal(remote, local, check_exact=True)
+
+
+@pytest.mark.parametrize("key, value", [("plant.cylinder", "two-chamber"), ("sim.delay", 1),
+                                        ("noise.position_quant", 1e-6)])
+def test_lab_sensor_pipeline_is_refused_for_python_laws(key, value):
+    # the per-period stepper does not carry quantisation, delay or the two-chamber checks yet
+    sc = paper(**{"sim.t_end": 0.01, "sim.t_skip": 0.0, key: value})
+    with pytest.raises(ehpy.ScenarioError, match="not yet supported with a law written in Python"):
+        ehpy.simulate(sc, controller=lambda t, meas, ref, state: 0.0)
+
+
+def test_lab_sensor_pipeline_is_refused_in_batch_overrides():
+    sc = paper(**{"sim.t_end": 0.01, "sim.t_skip": 0.0})
+    with pytest.raises(ehpy.ScenarioError, match="noise.position_quant"):
+        ehpy.simulate_batch(sc, {"noise.position_quant": np.array([0.0, 1e-6])},
+                            controller=lambda t, meas, ref, state: np.zeros(2))
