@@ -13,7 +13,13 @@ import ehpy
 import pytest
 
 PKG = Path(ehpy.__file__).resolve().parent
-ROOT = PKG.parent.parent
+ROOT = Path(__file__).resolve().parents[1]  # the repository (the package may be installed elsewhere)
+
+
+def _name(p: Path) -> str:
+    return str(p.relative_to(PKG.parent) if p.is_relative_to(PKG) else p.relative_to(ROOT))
+
+
 FILES = sorted(PKG.rglob("*.py")) + sorted((ROOT / "tests").rglob("*.py")) + sorted((ROOT / "benches").glob("*.py"))
 
 # names from the standard library that 3.9 does not have
@@ -108,9 +114,9 @@ def problems(src: str, name: str = "<src>") -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("path", FILES, ids=[str(p.relative_to(ROOT)) for p in FILES])
+@pytest.mark.parametrize("path", FILES, ids=[_name(p) for p in FILES])
 def test_module_runs_on_python_3_9(path):
-    assert problems(path.read_text(encoding="utf-8"), str(path.relative_to(ROOT))) == []
+    assert problems(path.read_text(encoding="utf-8"), _name(path)) == []
 
 
 @pytest.mark.parametrize("src", [
