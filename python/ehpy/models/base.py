@@ -12,6 +12,7 @@ Adding a model: a module with a subclass of :class:`Model` and one line in
 
 from __future__ import annotations
 
+import abc
 import os
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Callable, Protocol
@@ -54,7 +55,7 @@ def available_bytes() -> float:
         return _FALLBACK_MEMORY
 
 
-class Model:
+class Model(abc.ABC):
     """One model of the front. Subclasses fill in the methods; the shared ones are here."""
 
     name: str = ""
@@ -64,10 +65,11 @@ class Model:
     noun: str = "scenario"  # in messages: "not a numeric scenario key"
 
     # --- scenario ---------------------------------------------------------------------------
+    @abc.abstractmethod
     def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
         """Validates the parsed TOML and returns it with every default filled (raises
         :class:`ehpy.ScenarioError`)."""
-        raise NotImplementedError
+        ...
 
     def pin(self, raw: dict[str, Any], resolved: Mapping[str, Any]) -> None:
         """Before :meth:`ehpy.Scenario.replace` perturbs raw: fix what must stay nominal."""
@@ -77,29 +79,35 @@ class Model:
         """Sets a dotted key in raw data, as a batch override of it would."""
         set_dotted(raw, key, value, source)
 
+    @abc.abstractmethod
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
         """What the core's functions for this model take."""
-        raise NotImplementedError
+        ...
 
     # --- runs -------------------------------------------------------------------------------
+    @abc.abstractmethod
     def run(self, sc: Scenario) -> Result:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def batch(self, sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep: bool, threads: int | None,
               progress: Callable[[int], None] | None, first_index: int) -> BatchResult:
         """N runs, ``overrides`` already checked against :meth:`batch_keys`."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
         """The numeric keys a batch may override."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def metric_names(self, resolved: Mapping[str, Any]) -> list[str]:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def signal_names(self, resolved: Mapping[str, Any]) -> list[str]:
         """Every signal of a run by one name each."""
-        raise NotImplementedError
+        ...
 
     def signal(self, trajectories: Mapping[str, np.ndarray], name: str) -> np.ndarray:
         """One signal of :meth:`signal_names` from a batch's trajectories: (N, T)."""
@@ -118,33 +126,38 @@ class Model:
                                 "of memory free; raise sim.save_every, shorten sim.t_end or keep metrics only")
 
     # --- analysis ---------------------------------------------------------------------------
+    @abc.abstractmethod
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         """The core's step-size guidance for a scenario (see :mod:`ehpy.guidance`)."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         """The schema entry (allowed range) of a batch key."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def nominal(self, resolved: Mapping[str, Any], key: str) -> float:
         """The value of a batch key in a resolved scenario."""
-        raise NotImplementedError
+        ...
 
     def default_controllers(self, resolved: Mapping[str, Any]) -> list[str]:
         """The study's controllers when the study names none."""
         return [self.name]
 
+    @abc.abstractmethod
     def envelope_signals(self, resolved: Mapping[str, Any]) -> list[str]:
         """Signals of a study's envelope plot, always kept."""
-        raise NotImplementedError
+        ...
 
     def study_signals(self, resolved: Mapping[str, Any]) -> list[str]:
         """Signals a study keeps when its ``[output] signals`` names none."""
         return self.envelope_signals(resolved)
 
+    @abc.abstractmethod
     def headline_metrics(self, resolved: Mapping[str, Any]) -> list[str]:
         """The metrics a study's ECDF and scatter figures show."""
-        raise NotImplementedError
+        ...
 
     # which of the study figure sets of ehpy.plots.study: "controllers" (one panel per controller,
     # paired) or "signals" (one panel per envelope signal)
@@ -154,9 +167,10 @@ class Model:
         """Whether a batch override of key changes the time grid (then a study keeps metrics only)."""
         return False
 
+    @abc.abstractmethod
     def plot(self, r: Result, path: str | os.PathLike[str], title: str | None = None) -> None:
         """The figure of one run."""
-        raise NotImplementedError
+        ...
 
     def __repr__(self) -> str:
         return f"<model {self.name}>"
