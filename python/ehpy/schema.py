@@ -68,6 +68,32 @@ class Num:
                 raise ScenarioError(source, key, v, f"must be {kind}{self._range()}{self._magnitude()}")
         return int(v) if self.integer else float(v)
 
+    def passes(self, a: Any) -> Any:
+        """Which values of a float array `check` accepts (a boolean array), without the messages:
+        a batch checks its columns at once and asks `check` only of the values this refuses."""
+        import numpy as np
+        a = np.asarray(a, dtype=np.float64)
+        finite = np.isfinite(a)
+        ok = finite.copy()
+        if self.inf:
+            ok |= a == np.inf
+        if self.neg_inf:
+            ok |= a == -np.inf
+        if self.integer:
+            ok &= ~finite | (a == np.floor(a))
+        with np.errstate(invalid="ignore"):
+            if self.gt is not None:
+                ok &= a > self.gt
+            if self.ge is not None:
+                ok &= a >= self.ge
+            if self.choices is not None:
+                ok &= np.isin(a, self.choices)
+            if self.magnitude is not None:
+                lo, hi = self.magnitude
+                m = np.abs(a)
+                ok &= (a == 0) | ~finite | ((m >= lo) & (m <= hi))
+        return ok
+
     def _magnitude(self) -> str:
         if self.magnitude is None:
             return ""

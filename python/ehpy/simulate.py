@@ -198,7 +198,7 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         n = 1
     threads = _count_arg("threads", threads, 1, _MAX_THREADS, none_ok=True)
     first_index = _count_arg("first_index", first_index, 0, 2 ** 62)
-    refused = _refused_runs(sc, cols, n)
+    refused = _refused_runs(sc, model, cols, n)
     # a refused run's values go to the core as NaN, which it refuses at once (status 3)
     core_cols = {k: v.copy() for k, v in cols.items()}
     for i in refused:
@@ -255,13 +255,25 @@ def _count_arg(name: str, v: Any, lo: int, hi: int, none_ok: bool = False) -> An
     return int(v)
 
 
-def _refused_runs(sc: Scenario, cols: Mapping[str, np.ndarray], n: int) -> dict[int, str]:
+def _refused_runs(sc: Scenario, model: Any, cols: Mapping[str, np.ndarray], n: int) -> dict[int, str]:
     """Run index to the reason ``replace()`` refuses its values: a batch run passes the checks
-    of a single scenario (ranges, types, t_skip < t_end, times on the grid)."""
+    of a single scenario (ranges, types, t_skip < t_end, times on the grid).
+
+    Columns whose checks are their schema range alone are checked at once; ``replace()`` (a
+    scenario made, about 0.2 ms) is asked only of the rows that fail, or of every row when a
+    column's check needs other keys. The core checks each row's configuration again.
+    """
     refused: dict[int, str] = {}
     seen: dict[tuple[float, ...], str | None] = {}
     keys = list(cols)
-    for i in range(n):
+    suspect = np.zeros(n, dtype=bool)
+    for k in keys:
+        spec = model.key_spec(sc.resolved, k) if model.checked_alone(k) else None
+        if spec is None:
+            suspect[:] = True
+            break
+        suspect |= ~spec.passes(cols[k])
+    for i in map(int, np.flatnonzero(suspect)):
         vals = tuple(float(cols[k][i]) for k in keys)
         if vals not in seen:
             try:

@@ -167,6 +167,11 @@ class Model(abc.ABC):
         """Whether a batch override of key changes the time grid (then a study keeps metrics only)."""
         return False
 
+    def checked_alone(self, key: str) -> bool:
+        """Whether the front's checks of key's value need no other key (its schema range is all
+        of it): a batch then checks such columns at once. No unless a model says so."""
+        return False
+
     @abc.abstractmethod
     def plot(self, r: Result, path: str | os.PathLike[str], title: str | None = None) -> None:
         """The figure of one run."""

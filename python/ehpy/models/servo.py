@@ -327,6 +327,12 @@ class ServoModel(Model):
     def changes_grid(self, key: str) -> bool:
         return key.startswith("sim.") or key == "controller.levant_order"
 
+    def checked_alone(self, key: str) -> bool:
+        # the times are checked against each other and the grid (_check_times); the core's
+        # own cross-key checks run again on every batch row
+        head, _, leaf = key.rpartition(".")
+        return not (head == "sim" or leaf.startswith("step"))
+
     def plot(self, r: Result, path: str | os.PathLike[str], title: str | None = None) -> None:
         from ..plots.servo import plot_servo  # matplotlib only when a figure is drawn
         plot_servo(r, path, title=title)
