@@ -207,3 +207,18 @@ def test_builtin_tune_study_validates():
     ts = tuning.parse(st.load_study("tune"))
     assert [k.key for k in ts.keys] == ["controller.k1", "controller.k3", "controller.l0"]
     assert all(k.log for k in ts.keys) and ts.study.n == 48
+
+
+def test_a_python_law_is_refused_for_tuning_not_silently_replaced(tmp_path):
+    # its gains are not scenario keys: tuning controller.k1 would tune the built-in law instead
+    (tmp_path / "laws.py").write_text("def pd(t, meas, ref, state):\n    return 500.0 * (ref['yd'] - meas['y'])\n")
+    d = tune_study()
+    d["controllers"] = ["laws.py:pd"]
+    d["set"]["sim.control_period"] = 1e-4
+    f = tmp_path / "t.toml"
+    from ehpy._toml import dumps
+    f.write_text(dumps(d))
+    with pytest.raises(ScenarioError, match="law written in Python") as ei:
+        ehpy.tune(str(f), tmp_path / "t", progress=False)
+    assert "controllers" in str(ei.value) and "\n" not in str(ei.value)
+    assert not (tmp_path / "t").exists()

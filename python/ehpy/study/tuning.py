@@ -62,6 +62,7 @@ import numpy as np
 
 from ..errors import ScenarioError
 from ..result import atomic_write
+from .spec import CONTROLLERS
 
 STATS = ("mean", "p50", "p95", "max", "cvar90")
 OPTIMIZERS = ("cma",)
@@ -159,6 +160,10 @@ def parse(spec: Any) -> TuneSpec:
     if len(spec.controllers) != 1:
         raise ScenarioError(source, "controllers", spec.controllers, "tune one controller: give a single one")
     controller = spec.controllers[0]
+    if controller in spec.laws:  # its gains are its own, not scenario keys: tuning them would tune nothing
+        raise ScenarioError(source, "controllers", controller, "a law written in Python reads no controller.* "
+                            "keys, so there is nothing to tune; tune a built-in controller ("
+                            + ", ".join(c for c in CONTROLLERS if c != "none") + ")")
     sc = spec.scenarios[controller]
     keys_raw = raw.get("keys")
     if not isinstance(keys_raw, Mapping) or not keys_raw:
