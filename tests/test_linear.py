@@ -170,6 +170,22 @@ def test_levant_is_linearised_with_exact_velocity_and_says_so():
     assert np.allclose(np.sort_complex(cl.poles()), want, rtol=1e-6)
 
 
+def test_lab_effects_left_out_of_the_linear_model_are_said():
+    # the linear model is the load-pressure servo: a lab plant's valve, friction, delay... are not in it
+    lab = ehpy.Scenario.builtin("lab-servo").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0, "plant.fc": 0.0})
+    with pytest.warns(linear.LinearizationWarning, match="not in the linear model"):
+        g = linear.linearize(lab, "plant", at=0.05)
+    note = next(n for n in g.ehpy_notes if n.startswith("not in the linear model"))
+    for key in ("plant.cylinder", "plant.valve_wn", "plant.fs", "sim.delay", "noise.position_quant"):
+        assert key in note
+    assert g.state_labels == ["x1", "x2", "x3"]  # no valve states: the note is why
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", linear.LinearizationWarning)
+        assert linear.linearize(paper(), "plant").ehpy_notes == []
+    r = _cli("linearize", "lab-servo", "--loop", "plant", "--set", "sim.t_end=0.1", "--set", "sim.t_skip=0")
+    assert r.returncode == 0 and "note: not in the linear model" in r.stdout and "warning" not in r.stderr
+
+
 @pytest.mark.parametrize("kw", [{"controller.kind": "pid"},
                                 {"controller.velocity": "measured", "sim.control_period": 2e-4}])
 def test_margins_are_of_the_loop_broken_at_u(kw):

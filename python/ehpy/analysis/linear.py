@@ -35,6 +35,19 @@ LEVANT_NOTE = ("velocity = \"levant\": the differentiator has no derivative at z
                "linearised with v_hat = x2 (an exact differentiator)")
 
 
+def _not_linearised(sc: Scenario) -> str | None:
+    """The lab-plant effects the scenario has that the linear model leaves out, said as a note."""
+    p, sim = sc.resolved["plant"], sc.resolved["sim"]
+    left = [name for name, on in (
+        ('plant.cylinder = "two-chamber" (taken as the load-pressure cylinder)', p["cylinder"] == "two-chamber"),
+        ("plant.valve_wn (the second-order servo valve)", p["valve_wn"] > 0),
+        ("plant.fc, plant.fs (Stribeck friction)", p["fc"] > 0 or p["fs"] > 0),
+        ("sim.delay (the DSP's delay)", sim["delay"] > 0),
+        ("noise.position_quant (the sensor's quantisation)", sc.resolved["noise"]["position_quant"] > 0),
+    ) if on]
+    return "not in the linear model: " + "; ".join(left) if left else None
+
+
 class LinearizationWarning(UserWarning):
     """An assumption the linear model makes that the nonlinear run does not."""
 
@@ -375,6 +388,10 @@ def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: fl
             notes.append(LEVANT_NOTE)
             warnings.warn(LEVANT_NOTE, LinearizationWarning, stacklevel=2)
         sys = to_statespace(closed_matrices(sc, op.x3, op.xv, op.u), "closed")
+    lab = _not_linearised(sc)
+    if lab:
+        notes.append(lab)
+        warnings.warn(lab, LinearizationWarning, stacklevel=2)
     if _saturated(sc, op.u) and loop == "plant":
         notes.append(f"u = {op.u:.4g} is at its limit there: the input has no effect (B = 0)")
     sys.ehpy_at = op
@@ -500,7 +517,9 @@ def cmd_linearize(args: Any) -> int:
     require_control()
     print(f"{sc.source}: {args.loop} loop linearised at t = {args.at:g} s")
     if args.loop == "plant":
-        sys = linearize(sc, "plant", args.at)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", LinearizationWarning)  # printed as notes below
+            sys = linearize(sc, "plant", args.at)
         op = sys.ehpy_at
         print(f"  operating point: x3 = {op.x3:.6g} Pa, xv = {op.xv:.6g} m, u = {op.u:.6g}")
         print("  poles (1/s):")
