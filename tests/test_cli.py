@@ -47,6 +47,24 @@ def test_scenarios_list_and_show():
     assert ehpy.Scenario.loads(p.stdout).get("controller.k1") == 350.0
 
 
+def test_scenarios_lists_studies_too_and_shows_one_as_a_file(tmp_path):
+    from ehpy.study import load_study
+    p = ehpy_cli("scenarios")
+    assert p.returncode == 0
+    # each description is its file's first sentence, not its first comment line cut mid-sentence
+    assert "a 16-bit" in p.stdout and "(docs/model.md)." in p.stdout
+    for name in ("robustness", "sensitivity", "tune"):
+        assert f"  {name} " in p.stdout
+    p = ehpy_cli("scenarios", "show", "robustness")
+    assert p.returncode == 0
+    (tmp_path / "mine.toml").write_text(p.stdout)
+    assert load_study(str(tmp_path / "mine.toml")).n == load_study("robustness").n
+    p = ehpy_cli("scenarios", "show", "robustness", "--all")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--all" in p.stderr
+    p = ehpy_cli("scenarios", "show")
+    assert p.returncode == 2 and "None" not in p.stderr and "robustness" in p.stderr
+
+
 def test_stability_prints_gamma_and_bound():
     p = ehpy_cli("stability", "paper")
     assert p.returncode == 0, p.stderr

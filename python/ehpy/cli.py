@@ -90,16 +90,49 @@ def check_out_file(opt: str, path: str | os.PathLike[str]) -> None:
         raise ScenarioError(opt, opt, str(path), why)
 
 
+def _first_sentence(text: str, width: int = 100, lines: int = 3) -> list[str]:
+    """The first sentence of a file's leading comment block, wrapped (at most ``lines`` lines)."""
+    import itertools
+    import re
+    import textwrap
+    head = " ".join(ln.lstrip("#").strip() for ln in itertools.takewhile(lambda ln: ln.startswith("#"),
+                                                                         text.splitlines()))
+    m = re.search(r"[.?](?=\s+[A-Z`(]|\s*$)", head)
+    out = textwrap.wrap(head[:m.end()] if m else head, width)
+    return out[:lines - 1] + [textwrap.shorten(" ".join(out[lines - 1:]), width, placeholder=" …")] \
+        if len(out) > lines else out
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
+    from importlib import resources
+
     from .scenario import builtin_names, builtin_text
+    # listed from the package's files, not ehpy.study: this must work without pandas and pyarrow
+    studies = sorted(f.name[:-5] for f in resources.files("ehpy").joinpath("studies").iterdir()
+                     if f.name.endswith(".toml"))
+
+    def study_text(name: str) -> str:
+        return resources.files("ehpy").joinpath("studies", f"{name}.toml").read_text()
+
     if args.action == "show":
         if not args.name:
-            raise ScenarioError("scenarios show", "NAME", None, "give a built-in name: " + ", ".join(builtin_names()))
+            raise ScenarioError("scenarios show", "NAME", "", "give a built-in scenario or study: "
+                                + ", ".join(builtin_names() + studies))
+        if args.name in studies and args.name not in builtin_names():
+            if args.all:
+                raise ScenarioError("scenarios show", "--all", args.name, "is for a scenario; a study file "
+                                    "is shown as it is (docs/studies.md)")
+            sys.stdout.write(study_text(args.name))
+            return 0
         sys.stdout.write(_every_key(args.name) if args.all else builtin_text(args.name))
         return 0
-    for name in builtin_names():
-        first = next((ln[1:].strip() for ln in builtin_text(name).splitlines() if ln.startswith("#")), "")
-        print(f"{name:10s} {first}")
+    for names, text, what in ((builtin_names(), builtin_text, "scenarios (ehpy simulate NAME)"),
+                              (studies, study_text, "studies (ehpy montecarlo NAME; with [tune]: ehpy tune NAME)")):
+        print(f"built-in {what}:")
+        for name in names:
+            first = _first_sentence(text(name), 100 - 21)
+            print(f"  {name:18s} " + ("\n" + " " * 21).join(first))
+    print("ehpy scenarios show NAME prints one as a file to start from.")
     return 0
 
 
@@ -168,24 +201,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="a scenario file or a built-in name (ehpy scenarios)")
     s.add_argument("--out", help="write the result (.npz, .csv, or .mat for MATLAB)")
     s.add_argument("--plot", help="draw the run (.png, .svg or .pdf)")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key, e.g. --set plant.m=12")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key (repeatable), e.g. --set plant.m=12")
     s.add_argument("--force", action="store_true",
                    help="run even when dt exceeds the method's stability limit (sim.force = true)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios, or show one as a file")
-    s.add_argument("action", nargs="?", choices=["list", "show"], default="list")
-    s.add_argument("name", nargs="?")
+    s.add_argument("action", nargs="?", choices=["list", "show"], default="list",
+                   help="list (default): the built-in scenarios and studies; show NAME: print one as a file")
+    s.add_argument("name", nargs="?", help="show: a built-in scenario or study")
     s.add_argument("--all", action="store_true",
                    help="show: every key with its value, unit and meaning, not only the ones the file sets")
     s.set_defaults(func=cmd_scenarios)
 
     s = sub.add_parser("stability", help="the paper's stability condition, gamma and the ultimate bound, and the "
                        "step-size guidance (fastest modes, limit dt per method)")
-    s.add_argument("scenario")
+    s.add_argument("scenario", help="a scenario file or a built-in name (ehpy scenarios)")
     s.add_argument("--ddmax", type=float, help="bound on |d'| [N/s] (default: from the disturbance)")
     s.add_argument("--theta", type=float, default=0.5, help="theta in (0, 1), default 0.5")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="change a key (repeatable), e.g. --set controller.l0=2000")
     s.set_defaults(func=cmd_stability)
 
     for mod, fn, name, what in SUBCOMMANDS:
