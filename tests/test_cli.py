@@ -131,3 +131,13 @@ def test_result_to_xarray():
     ds = r.to_xarray()
     np.testing.assert_array_equal(ds["x1"].values, r["x1"])
     assert ds.attrs["status"] == 0
+
+
+def test_every_subcommand_has_a_section_in_the_cli_page():
+    import argparse
+    from pathlib import Path
+    page = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    from ehpy import cli
+    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name in sub.choices:
+        assert f"## `ehpy {name}`" in page, f"docs/cli.md has no section for ehpy {name}"
