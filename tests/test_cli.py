@@ -141,3 +141,23 @@ def test_every_subcommand_has_a_section_in_the_cli_page():
     sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     for name in sub.choices:
         assert f"## `ehpy {name}`" in page, f"docs/cli.md has no section for ehpy {name}"
+
+
+@pytest.mark.parametrize("argv", [
+    ["linearize", "paper", "--plot", "{f}/bode.png"],
+    ["linearize", "paper", "--plot", "{d}/missing/bode.png"],
+    ["frequency-response", "paper", "--out", "{f}/fr"],
+    ["frequency-response", "paper", "--plot", "{f}/fr.png"],
+    ["tune", "tune", "--out", "{f}/t"],
+    ["reproduce", "--out", "{f}/r"],
+    ["fit", "{d}/log.csv", "--scenario", "paper", "--keys", "plant.kv", "--out", "{f}"],
+])
+def test_an_output_under_a_file_or_missing_folder_is_bad_input_before_any_work(tmp_path, capsys, argv):
+    from ehpy import cli
+    f = tmp_path / "a-file"
+    f.write_text("x")
+    argv = [a.format(f=f, d=tmp_path) for a in argv]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ehpy: error: --") and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # nothing made

@@ -103,6 +103,30 @@ def _first_sentence(text: str, width: int = 100, lines: int = 3) -> list[str]:
         if len(out) > lines else out
 
 
+def check_out_dir(opt: str, path: str | os.PathLike[str]) -> None:
+    """Refuses, before any work, an output folder that is a file, sits under a file or could not
+    be made in its nearest existing folder (nothing is created here)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ScenarioError(opt, opt, str(path), "is a file, not a folder")
+    near = next(q for q in (p, *p.parents) if q.exists() or q == Path(q.anchor or "."))
+    if not near.is_dir():
+        raise ScenarioError(opt, opt, str(path), f"{near} is a file, not a folder")
+    if not os.access(near, os.W_OK | os.X_OK):
+        raise ScenarioError(opt, opt, str(path), f"folder {near} is not writable")
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Every subcommand's --plot file and --out folder, checked before any work (simulate and
+    montecarlo check their own)."""
+    if args.command in ("simulate", "montecarlo"):
+        return
+    if getattr(args, "plot", None):
+        check_out_file("--plot", args.plot)
+    if getattr(args, "out", None):
+        check_out_dir("--out", args.out)
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from importlib import resources
 
@@ -304,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
             from .guidance import StepSizeWarning
             warnings.simplefilter("default", StepSizeWarning)
             warnings.showwarning = _one_line_warning
+            _check_outputs(args)
             return int(args.func(args) or 0)
     except ScenarioError as e:
         print(f"ehpy: error: {e}", file=sys.stderr)

@@ -515,11 +515,12 @@ def cmd_linearize(args: Any) -> int:
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)
     require_control()
-    print(f"{sc.source}: {args.loop} loop linearised at t = {args.at:g} s")
+    head = f"{sc.source}: {args.loop} loop linearised at t = {args.at:g} s"  # printed once it worked
     if args.loop == "plant":
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", LinearizationWarning)  # printed as notes below
             sys = linearize(sc, "plant", args.at)
+        print(head)
         op = sys.ehpy_at
         print(f"  operating point: x3 = {op.x3:.6g} Pa, xv = {op.xv:.6g} m, u = {op.u:.6g}")
         print("  poles (1/s):")
@@ -533,6 +534,7 @@ def cmd_linearize(args: Any) -> int:
             # python-control's own remarks (e.g. its margin method) are not the user's concern
             warnings.simplefilter("ignore", UserWarning)
             s = summarize(sc, args.at)
+        print(head)
         for line in s.lines():
             print("  " + line)
         for note in s.notes:
