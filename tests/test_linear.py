@@ -182,6 +182,9 @@ def test_lab_effects_left_out_of_the_linear_model_are_said():
     with warnings.catch_warnings():
         warnings.simplefilter("error", linear.LinearizationWarning)
         assert linear.linearize(paper(), "plant").ehpy_notes == []
+    r = _cli("linearize", "paper")  # stable poles, a negative phase margin at one of three 0 dB crossings
+    assert r.returncode == 0 and "stable" in r.stdout and "phase margin -" in r.stdout
+    assert "note: a negative margin beside stable poles" in r.stdout
     r = _cli("linearize", "lab-servo", "--loop", "plant", "--set", "sim.t_end=0.1", "--set", "sim.t_skip=0")
     assert r.returncode == 0 and "note: not in the linear model" in r.stdout and "warning" not in r.stderr
 

@@ -539,6 +539,9 @@ def cmd_linearize(args: Any) -> int:
             print("  " + line)
         for note in s.notes:
             print("  note: " + note)
+        if s.stable and (s.phase_margin < 0 or s.gain_margin < 1):
+            print("  note: a negative margin beside stable poles: the loop gain at u crosses 0 dB or -180 deg more "
+                  "than once and the smallest margin is reported; the poles are the stability verdict (docs/linear.md)")
     if args.plot:
         bode_plot(sc, args.plot, args.loop, args.at)
         print(f"wrote {args.plot}")
