@@ -93,7 +93,7 @@ def test_pa_pb_give_the_load_pressure(data):
 @pytest.mark.parametrize("change, match", [
     (lambda d: d["t"].__setitem__(5, d["t"][5] + 3e-5), "uniform"),
     (lambda d: d["y"].__setitem__(7, np.nan), "NaN"),
-    (lambda d: d.pop("u"), "missing column"),
+    (lambda d: d.pop("u"), "no column 'u'"),
 ])
 def test_bad_data_is_refused(data, change, match):
     d = {k: np.array(v) for k, v in data.items()}

@@ -115,13 +115,16 @@ def load_data(data: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[dict[st
 
 
 def _check_data(cols: dict[str, np.ndarray], src: str, n_keys: int) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    given = ", ".join(cols) or "none"
     if "y" not in cols and "x1" in cols:
         cols["y"] = cols["x1"]
     for k in ("t", "u", "y"):
         if k not in cols:
-            raise ScenarioError(src, k, None, "missing column; the data needs t, u, y (and optionally x3, or pa and pb)")
+            raise ScenarioError(src, "", "", f"no column {k!r}: the data needs t, u, y (or x1) and optionally x3, "
+                                f"or pa and pb; of these it has {given}")
     if ("pa" in cols) != ("pb" in cols):
-        raise ScenarioError(src, "pa" if "pa" not in cols else "pb", None, "give both pa and pb, or neither")
+        raise ScenarioError(src, "", "", f"no column {'pa' if 'pa' not in cols else 'pb'!r}: give both pa and pb, "
+                            "or neither")
     channels = {"y": cols["y"]}
     if "x3" in cols:
         channels["x3"] = cols["x3"]
