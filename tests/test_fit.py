@@ -138,3 +138,13 @@ def test_cli_writes_fit_json_and_png(tmp_path, data):
     assert not (tmp_path / "bad").exists()
     r = _cli("fit", str(csv), "--scenario", str(sc), "--keys", "plant.nope")
     assert r.returncode == 2 and "plant.nope" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_a_rig_with_a_dsp_delay_is_replayed_with_it():
+    # lab-servo logs the law's u, which reaches the valve one control period later (sim.delay = 1):
+    # the closed-loop run's own log must be fitted back to its own parameters, from a wrong start
+    lab = ehpy.Scenario.builtin("lab-servo").replace(**{"sim.t_end": 0.3, "sim.t_skip": 0.0})
+    r = ehpy.simulate(lab)
+    data = {"t": r.t, "u": r["u"], "y": r["x1"], "x3": r["x3"]}
+    res = fit(data, lab.replace(**{"plant.kv": 1.2e-5}), ["plant.kv"], threads=1)
+    assert res.estimates["plant.kv"] == pytest.approx(1.33e-5, rel=1e-6)

@@ -342,7 +342,9 @@ def replay_scenario(sc: Scenario, t: np.ndarray, u: np.ndarray, *, x3_0: float |
     return sc.replace(**{
         "controller.kind": "none", "controller.u": {"t": tt, "u": [float(x) for x in u]},
         "sim.dt": h / sub, "sim.save_every": sub, "sim.t_end": (n - 1) * h, "sim.t_skip": 0.0,
-        "sim.control_period": 0.0, "sim.force": True, "noise.position_std": 0.0, "noise.position_bound": 0.0,
+        # a DSP's delay (sim.delay, in control periods) stays between the logged u and the valve
+        "sim.control_period": sc.resolved["sim"]["control_period"] if sc.resolved["sim"]["delay"] else 0.0,
+        "sim.force": True, "noise.position_std": 0.0, "noise.position_bound": 0.0,
         "plant.x0": x0,
     })
 
