@@ -151,8 +151,10 @@ def test_every_subcommand_has_a_section_in_the_cli_page():
     ["tune", "tune", "--out", "{f}/t"],
     ["reproduce", "--out", "{f}/r"],
     ["fit", "{d}/log.csv", "--scenario", "paper", "--keys", "plant.kv", "--out", "{f}"],
+    ["frequency-response", "paper", "--threads", "0"],
+    ["fit", "{d}/log.csv", "--scenario", "paper", "--keys", "plant.kv", "--threads", "0"],
 ])
-def test_an_output_under_a_file_or_missing_folder_is_bad_input_before_any_work(tmp_path, capsys, argv):
+def test_bad_outputs_and_thread_counts_are_bad_input_before_any_work(tmp_path, capsys, argv):
     from ehpy import cli
     f = tmp_path / "a-file"
     f.write_text("x")

@@ -117,8 +117,11 @@ def check_out_dir(opt: str, path: str | os.PathLike[str]) -> None:
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
-    """Every subcommand's --plot file and --out folder, checked before any work (simulate and
-    montecarlo check their own)."""
+    """Every subcommand's --threads, --plot file and --out folder, checked before any work
+    (simulate and montecarlo check their own files)."""
+    threads = getattr(args, "threads", None)
+    if threads is not None and threads < 1:
+        raise ScenarioError("--threads", "", threads, "must be an integer >= 1")
     if args.command in ("simulate", "montecarlo"):
         return
     if getattr(args, "plot", None):
