@@ -163,3 +163,24 @@ def test_bad_outputs_and_thread_counts_are_bad_input_before_any_work(tmp_path, c
     err = capsys.readouterr().err
     assert err.startswith("ehpy: error: --") and err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # nothing made
+
+
+def test_simulate_runs_a_python_law_and_says_when_it_raises(tmp_path):
+    # the law is the built-in PID's P part with feed-forward: it must track, and its plot names it
+    (tmp_path / "laws.py").write_text(
+        "def pd(t, meas, ref, state):\n    return 500.0 * (ref['yd'] - meas['y']) + 97.0 * ref['yd_dot']\n"
+        "def bad(t, meas, ref, state):\n    return meas['v']\n")
+    run = ["simulate", "paper", "--set", "sim.control_period=1e-4", "--set", "sim.t_end=0.6", "--set", "sim.t_skip=0.1"]
+    p = ehpy_cli(*run, "--controller", "laws.py:pd", "--out", "r.npz", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    r = np.load(tmp_path / "r.npz")
+    assert np.max(np.abs(r["e"])) < 1e-3  # 2 cm sine tracked to under 1 mm
+    builtin = ehpy_cli(*run, "--out", "b.npz", cwd=tmp_path)
+    assert builtin.returncode == 0 and not np.array_equal(np.load(tmp_path / "b.npz")["u"], r["u"])
+    p = ehpy_cli(*run, "--controller", "laws.py:bad", cwd=tmp_path)
+    assert p.returncode == 3 and p.stderr.count("\n") == 1 and "KeyError: 'v'" in p.stderr
+    for spec in ("laws.py", "laws.py:nope", "missing.py:pd"):
+        p = ehpy_cli(*run, "--controller", spec, cwd=tmp_path)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--controller" in p.stderr
+    p = ehpy_cli("simulate", "paper", "--controller", "laws.py:pd", cwd=tmp_path)
+    assert p.returncode == 2 and "sim.control_period" in p.stderr

@@ -39,7 +39,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if p is not None:
             check_out_file(f"--{opt}", p)
     sc = _scenario(args.scenario, args.set)
-    r = simulate(sc, force=True if args.force else None)
+    from .law import LawError, is_law_spec, load_law
+    law = None
+    if args.controller:
+        if not is_law_spec(args.controller):
+            raise ScenarioError("--controller", "--controller", args.controller, 'must be "path/to/laws.py:Name" '
+                                "(a law written in Python; a built-in one is --set controller.kind=...)")
+        law = load_law(args.controller, None, "--controller")
+    try:
+        r = simulate(sc, force=True if args.force else None, controller=law)
+    except LawError as e:  # the law's own failure: the run's status 5, said in one line
+        print(f"ehpy: status 5 (law_error): {e}", file=sys.stderr)
+        return EXIT_NOT_OK
+    if law is not None:
+        from .law import law_name
+        r.ehpy_law = law_name(law)  # type: ignore[attr-defined]
     print(f"{sc.source}: status {r.status} ({r.status_text}), {len(r.t)} samples")
     for k, v in r.metrics.items():
         print(f"  {k:20s} {v:.6g}")
@@ -231,6 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key (repeatable), e.g. --set plant.m=12")
     s.add_argument("--force", action="store_true",
                    help="run even when dt exceeds the method's stability limit (sim.force = true)")
+    s.add_argument("--controller", metavar="LAWS.py:NAME",
+                   help="run a law written in Python instead of the scenario's (docs/laws.md; needs "
+                        "sim.control_period > 0)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios, or show one as a file")

@@ -31,6 +31,8 @@ def run_title(r: Result, source: str | None = None) -> str:
         what += " + DOB 2"
     if kind in ("backstepping-dob", "backstepping"):
         what += ", measured velocity" if ctl.get("velocity") == "measured" else ", Levant velocity"
+    if hasattr(r, "law_signals"):  # a law written in Python ran, not the scenario's kind
+        what = f"Python law {getattr(r, 'ehpy_law', '')}".rstrip()
     model = sc.get("model", r.kind)
     name = ""
     if source:
