@@ -171,6 +171,21 @@ def test_python_api_returns_the_table(tmp_path, sobol_run):
     assert set(t3["metric"]) == {"rmse_e"} and "mu_star" in t3.columns
 
 
+def test_a_study_file_with_a_python_law_finds_it_beside_itself_from_any_folder(tmp_path, monkeypatch):
+    # the law's path is relative to the study file, also when ehpy.sensitivity changes [sensitivity]
+    from ehpy._toml import dumps
+    d = sens_study(n=2)
+    d["controllers"] = ["laws.py:pd"]
+    d["set"]["sim.control_period"] = 1e-4
+    del d["sensitivity"]
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "laws.py").write_text("def pd(t, meas, ref, state):\n    return 500.0 * (ref['yd'] - meas['y'])\n")
+    (tmp_path / "s" / "study.toml").write_text(dumps(d))
+    monkeypatch.chdir(tmp_path)
+    t = ehpy.sensitivity("s/study.toml", tmp_path / "o", progress=False, method="morris", metrics=["rmse_e"])
+    assert len(t) == 3 and t["controller"].str.endswith("laws.py:pd").all() and (t["failed"] == 0).all()
+
+
 @pytest.mark.parametrize("sens, key", [
     ({"method": "fast"}, "sensitivity.method"),
     ({"metrics": ["rmse"]}, "sensitivity.metrics"),

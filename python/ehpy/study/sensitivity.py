@@ -407,6 +407,11 @@ def _raw(study: Any) -> tuple[dict[str, Any], str]:
     if p.is_file() and isinstance(sarg, str) and (sarg.endswith(".toml") or "/" in sarg) \
             and not Path(sarg).is_absolute():
         raw["scenario"] = str(p.resolve().parent / sarg)
+    ctl = raw.get("controllers")
+    if p.is_file() and isinstance(ctl, list):  # a Python law's path is relative to the study file too
+        from ..law import is_law_spec
+        raw["controllers"] = [str(p.resolve().parent / c) if isinstance(c, str) and is_law_spec(c)
+                              and not Path(c).is_absolute() else c for c in ctl]
     return raw, source
 
 
