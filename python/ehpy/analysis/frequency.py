@@ -300,7 +300,7 @@ def add_parsers(sub: Any) -> None:
     s.add_argument("scenario", help="a scenario file or a built-in name")
     s.add_argument("--freqs", help="frequencies [Hz], comma separated (default 40 from 1 to 300 Hz)")
     s.add_argument("--amplitudes", help="reference amplitudes [m], comma separated (default the scenario's / 100)")
-    s.add_argument("--periods", type=int, default=3, help="periods of the lowest frequency fitted (default 3)")
+    s.add_argument("--periods", type=int, default=3, help="periods of the lowest frequency fitted, at least 2 (default 3)")
     s.add_argument("--threads", type=int, help="threads for the batch (default: all cores)")
     s.add_argument("--out", help="directory for frequency_response.csv and .json")
     s.add_argument("--plot", help="write the Bode plot (.png)")

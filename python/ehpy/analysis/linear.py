@@ -554,7 +554,7 @@ def add_parsers(sub: Any) -> None:
                        "(needs python-control: pip install ehpy[control])")
     s.add_argument("scenario", help="a scenario file or a built-in name")
     s.add_argument("--loop", choices=["plant", "closed"], default="closed",
-                   help="the plant u -> y, x3 or the closed loop yd, d -> y, u (default)")
+                   help="the plant u -> y, x3, or the closed loop yd, d -> y, u (default: closed; ehpy.linearize's default is plant)")
     s.add_argument("--at", type=float, default=0.0, help="time of the operating point [s] (default 0)")
     s.add_argument("--plot", help="write a Bode plot (.png)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key, e.g. --set plant.m=12")
