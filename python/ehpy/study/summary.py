@@ -74,8 +74,8 @@ def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str
     L: list[str] = [f"# Monte-Carlo study: {spec.name}", ""]
     L.append(f"- study: `{spec.source}`")
     L.append(f"- scenario: `{spec.scenario_label}`")
-    L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) × {len(spec.controllers)} controllers "
-             f"({', '.join(spec.controllers)}) = {spec.n_runs} runs, paired (same parameters, same noise seed)")
+    L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) × {len(spec.controllers)} controller"
+             f"{'s' if len(spec.controllers) != 1 else ''} ({', '.join(spec.controllers)}) = {spec.n_runs} runs, paired (same parameters, same noise seed)")
     L += _varied_lines(spec, "nothing (noise seeds only)")
     t_skip = spec.scenario.get("sim.t_skip")
     L.append(f"- metrics over t ≥ {t_skip:g} s of {spec.scenario.get('sim.t_end'):g} s; percentiles over the "
