@@ -47,6 +47,24 @@ def test_scenarios_list_and_show():
     assert ehpy.Scenario.loads(p.stdout).get("controller.k1") == 350.0
 
 
+def test_scenarios_lists_studies_too_and_shows_one_as_a_file(tmp_path):
+    from ehpy.study import load_study
+    p = ehpy_cli("scenarios")
+    assert p.returncode == 0
+    # each description is its file's first sentence, not its first comment line cut mid-sentence
+    assert "a 16-bit" in p.stdout and "(docs/model.md)." in p.stdout
+    for name in ("robustness", "sensitivity", "tune"):
+        assert f"  {name} " in p.stdout
+    p = ehpy_cli("scenarios", "show", "robustness")
+    assert p.returncode == 0
+    (tmp_path / "mine.toml").write_text(p.stdout)
+    assert load_study(str(tmp_path / "mine.toml")).n == load_study("robustness").n
+    p = ehpy_cli("scenarios", "show", "robustness", "--all")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--all" in p.stderr
+    p = ehpy_cli("scenarios", "show")
+    assert p.returncode == 2 and "None" not in p.stderr and "robustness" in p.stderr
+
+
 def test_stability_prints_gamma_and_bound():
     p = ehpy_cli("stability", "paper")
     assert p.returncode == 0, p.stderr
@@ -113,3 +131,56 @@ def test_result_to_xarray():
     ds = r.to_xarray()
     np.testing.assert_array_equal(ds["x1"].values, r["x1"])
     assert ds.attrs["status"] == 0
+
+
+def test_every_subcommand_has_a_section_in_the_cli_page():
+    import argparse
+    from pathlib import Path
+    page = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    from ehpy import cli
+    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name in sub.choices:
+        assert f"## `ehpy {name}`" in page, f"docs/cli.md has no section for ehpy {name}"
+
+
+@pytest.mark.parametrize("argv", [
+    ["linearize", "paper", "--plot", "{f}/bode.png"],
+    ["linearize", "paper", "--plot", "{d}/missing/bode.png"],
+    ["frequency-response", "paper", "--out", "{f}/fr"],
+    ["frequency-response", "paper", "--plot", "{f}/fr.png"],
+    ["tune", "tune", "--out", "{f}/t"],
+    ["reproduce", "--out", "{f}/r"],
+    ["fit", "{d}/log.csv", "--scenario", "paper", "--keys", "plant.kv", "--out", "{f}"],
+    ["frequency-response", "paper", "--threads", "0"],
+    ["fit", "{d}/log.csv", "--scenario", "paper", "--keys", "plant.kv", "--threads", "0"],
+])
+def test_bad_outputs_and_thread_counts_are_bad_input_before_any_work(tmp_path, capsys, argv):
+    from ehpy import cli
+    f = tmp_path / "a-file"
+    f.write_text("x")
+    argv = [a.format(f=f, d=tmp_path) for a in argv]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ehpy: error: --") and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # nothing made
+
+
+def test_simulate_runs_a_python_law_and_says_when_it_raises(tmp_path):
+    # the law is the built-in PID's P part with feed-forward: it must track, and its plot names it
+    (tmp_path / "laws.py").write_text(
+        "def pd(t, meas, ref, state):\n    return 500.0 * (ref['yd'] - meas['y']) + 97.0 * ref['yd_dot']\n"
+        "def bad(t, meas, ref, state):\n    return meas['v']\n")
+    run = ["simulate", "paper", "--set", "sim.control_period=1e-4", "--set", "sim.t_end=0.6", "--set", "sim.t_skip=0.1"]
+    p = ehpy_cli(*run, "--controller", "laws.py:pd", "--out", "r.npz", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    r = np.load(tmp_path / "r.npz")
+    assert np.max(np.abs(r["e"])) < 1e-3  # 2 cm sine tracked to under 1 mm
+    builtin = ehpy_cli(*run, "--out", "b.npz", cwd=tmp_path)
+    assert builtin.returncode == 0 and not np.array_equal(np.load(tmp_path / "b.npz")["u"], r["u"])
+    p = ehpy_cli(*run, "--controller", "laws.py:bad", cwd=tmp_path)
+    assert p.returncode == 3 and p.stderr.count("\n") == 1 and "KeyError: 'v'" in p.stderr
+    for spec in ("laws.py", "laws.py:nope", "missing.py:pd"):
+        p = ehpy_cli(*run, "--controller", spec, cwd=tmp_path)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--controller" in p.stderr
+    p = ehpy_cli("simulate", "paper", "--controller", "laws.py:pd", cwd=tmp_path)
+    assert p.returncode == 2 and "sim.control_period" in p.stderr
