@@ -38,6 +38,8 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
     m = len(seeds)
     metrics: np.ndarray = np.empty((0, 0, 0))  # sized by the first scenario's metrics
     traj: dict[str, np.ndarray] = {}
+    # why a run failed where the batch says (a refused value, a Python law that raised)
+    reasons = np.full((len(scenarios), m), "", dtype=object)
     t = None
     for c, text in enumerate(scenarios):
         law = None
@@ -58,12 +60,14 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
                            progress=cb, first_index=int(first), controller=law)
         for i, name in enumerate(names):
             metrics[c, :, i] = b.metrics[name]
+        for i, why in b.invalid.items():
+            reasons[c, i] = why
         if trajectories:
             t = b.t
             for s in signals:
                 v = model.signal(b.trajectories, s)
                 traj.setdefault(s, np.empty((len(scenarios), m, len(t))))[c] = v
-    return {"first": first, "metrics": metrics, "t": t, "traj": traj}
+    return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons}
 
 
 def _offset_progress(report: Callable[[int], None], base: int, done: int) -> None:
@@ -87,7 +91,8 @@ def _chunk_name(a: int, b: int, ext: str) -> str:
     return f"{'rows' if ext == 'parquet' else 'traj'}-{a:09d}-{b:09d}.{ext}"
 
 
-def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.ndarray) -> Any:
+def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.ndarray,
+                 reasons: np.ndarray | None = None) -> Any:
     """Rows of one chunk, sample-major: (sample, controller) for each sample, each controller."""
     import pandas as pd
     C, m, _ = metrics.shape
@@ -98,6 +103,8 @@ def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.nd
     flat = metrics.transpose(1, 0, 2).reshape(m * C, -1)
     for i, name in enumerate(spec.metric_names):
         cols[name] = flat[:, i].astype(np.int64) if name == "status" else flat[:, i]
+    cols["reason"] = (np.full(m * C, "", dtype=object) if reasons is None
+                      else reasons.transpose(1, 0).reshape(m * C))
     df = pd.DataFrame(cols)
     df["controller"] = df["controller"].astype(str)
     return df
@@ -141,7 +148,7 @@ def _write_chunk_files(spec: StudySpec, chunks: Path, res: Mapping[str, Any], va
         for s, a in res["traj"].items():
             arrays[s] = a.transpose(1, 0, 2).reshape(m * len(spec.controllers), -1)
         _write_npz(chunks / _chunk_name(first, first + m, "npz"), arrays)
-    df = _chunk_frame(spec, first, values, res["metrics"])
+    df = _chunk_frame(spec, first, values, res["metrics"], res.get("reasons"))
     atomic_write(chunks / _chunk_name(first, first + m, "parquet"), lambda tmp: df.to_parquet(tmp, index=False))
 
 
@@ -188,6 +195,9 @@ def _combine(spec: StudySpec, chunks: Path, paths: StudyPaths) -> Any:
     if pos != spec.n:
         raise RuntimeError(f"{chunks}: chunks do not cover samples 0..{spec.n}")
     frames = [pd.read_parquet(chunks / _chunk_name(a, b, "parquet")) for a, b in done]
+    for f in frames:
+        if "reason" not in f:  # a chunk written before runs carried their reason
+            f["reason"] = ""
     df = pd.concat(frames, ignore_index=True)
     atomic_write(paths.metrics, lambda tmp: write_metrics(tmp, df))
     if spec.keep == "trajectories":

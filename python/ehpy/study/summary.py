@@ -53,6 +53,7 @@ def _uncontrolled_summary(df: Any, spec: StudySpec, envelope_note: str | None) -
           "|---:|---:|---:|" + "---:|" * len(names),
           f"| {len(st)} | {bad} | {100 * bad / max(1, len(st)):.1f} % | "
           + " | ".join(str(int((st == k).sum())) for k in names) + " |"]
+    L += _reason_lines(df)
     L += ["", "## Metrics", "", "| metric | p5 | p50 | p95 |", "|---|---:|---:|---:|"]
     ok = df[df["status"] == 0]
     for m in spec.metric_names:
@@ -63,6 +64,25 @@ def _uncontrolled_summary(df: Any, spec: StudySpec, envelope_note: str | None) -
         cells = [_g(x) for x in np.percentile(v, PERCENTILES)] if len(v) else ["—"] * 3
         L.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(L) + "\n"
+
+
+def _reason_lines(df: Any, most: int = 5) -> list[str]:
+    """The most frequent reasons runs failed for (a refused value, a Python law that raised),
+    with one sample each; none when no run has a reason."""
+    if "reason" not in df:
+        return []
+    bad = df[df["reason"].astype(str) != ""]
+    if bad.empty:
+        return []
+    L = ["", "Why runs failed, where known (the `reason` column of metrics.parquet):", ""]
+    groups = bad.groupby("reason", sort=False)
+    for why, g in sorted(groups, key=lambda kv: -len(kv[1]))[:most]:
+        first = g.iloc[0]
+        who = f"{first['controller']}, " if "controller" in g else ""
+        L.append(f"- {len(g)} run{'s' if len(g) != 1 else ''} ({who}first sample {int(first['sample'])}): {why}")
+    if groups.ngroups > most:
+        L.append(f"- and {groups.ngroups - most} other reasons")
+    return L
 
 
 def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str:
@@ -90,6 +110,7 @@ def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str
         bad = int((st != 0).sum())
         L.append(f"| {c} | {len(st)} | {bad} | {100 * bad / max(1, len(st)):.1f} % | "
                  + " | ".join(str(int((st == k).sum())) for k in names) + " |")
+    L += _reason_lines(df)
     L += ["", "## Metrics (p5 / p50 / p95)", "", "| metric | " + " | ".join(spec.controllers) + " |",
           "|---|" + "---|" * len(spec.controllers)]
     ok = {c: df[(df["controller"] == c) & (df["status"] == 0)] for c in spec.controllers}
