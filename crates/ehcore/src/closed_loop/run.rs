@@ -1,7 +1,7 @@
 //! Stepping one lane group to t_end: Euler, RK4 or SDIRK on the grid i·dt, the sampled law,
 //! noise, the non-finite probe, the status, metrics and the record.
 
-use super::exo::At;
+use super::exo::{At, Exo, Sig};
 use super::layout::{ix, CTRL_STATES, NX, SIGNALS, X};
 use super::rhs::Aux;
 use super::{Group, Outcome};
@@ -117,31 +117,125 @@ impl<const L: usize> Group<L> {
     ) -> [Outcome; L] {
         let f = self.fl::<FAST>();
         let sim = &self.sim;
-        let (dt, n, se) = (sim.dt, sim.n_steps(), sim.save_every);
-        // the measurements of the last `delay` + 1 samples (y, x3, ps, x2), oldest first read
-        let n_delay = if f.delay { self.s.delay + 1 } else { 1 };
-        let mut past = vec![[V::<L>::splat(0.0); 4]; n_delay];
-        let mut n_samples = 0usize;
-        let nsave = sim.n_saved();
-        let ns = SIGNALS.len();
-        let keep = !traj.is_empty();
-        debug_assert!(!keep || traj.len() == L * ns * nsave);
+        let n = sim.n_steps();
         let nc = sim.control_steps();
-        let mut rng: [Rng; L] = core::array::from_fn(|l| Rng::new(self.seeds[l], runs[l]));
+        let (mut lp, mut pt) = self.start::<FAST>(runs, !traj.is_empty());
         let mut x = self.initial_state();
-        let mut noise = V::splat(0.0);
+        let mut ctl_count = 0usize;
         let mut held = Ctl::<L>::default();
-        let mut alive = [true; L];
-        let mut out = [Outcome {
-            status: Status::Ok.code(),
-            t_stop: sim.t_end,
-        }; L];
-        let mut acc = Accum::<L>::new();
-        let z = [V::splat(0.0); NX];
-        let (mut k1, mut k2, mut k3, mut k4, mut tmp) = (z, z, z, z, z);
-        let h = dt;
-        // the paper's structure integrates exactly these: a constant list lets the compiler keep
-        // the state in registers
+        for i in 0..=n {
+            if i & CANCEL_POLL_MASK == 0 && cancel.load(Ordering::Relaxed) {
+                let t = i as f64 * sim.dt;
+                for o in lp.out.iter_mut() {
+                    *o = Outcome {
+                        status: Status::Cancelled.code(),
+                        t_stop: t,
+                    };
+                }
+                return lp.out;
+            }
+            let p = self.point::<FAST>(&mut lp, &mut pt, &x, i);
+            if nc > 0 {
+                if ctl_count == 0 {
+                    // discrete controller: u_k from the samples at t_k, then Euler on the
+                    // estimators
+                    let t = i as f64 * sim.dt;
+                    let m = self.sample::<FAST>(&mut lp, &mut pt, &x, &p, t);
+                    let mut d = [V::splat(0.0); NX];
+                    held = if f.delay {
+                        // the measured velocity is sampled (and delayed) with the rest
+                        let mut xc = x;
+                        xc[ix::X2] = m.x2;
+                        self.controller::<FAST>(t, false, m.y, m.x3, m.ps, &xc, &p.s0.refs, &mut d)
+                    } else {
+                        self.controller::<FAST>(t, false, m.y, m.x3, m.ps, &x, &p.s0.refs, &mut d)
+                    };
+                    self.estimators_step(&mut x, &d);
+                }
+                // countdowns instead of i % n: an integer division per step costs more than
+                // the record
+                ctl_count = if ctl_count == 0 {
+                    nc - 1
+                } else {
+                    ctl_count - 1
+                };
+            }
+            let sampled = if nc > 0 { Some(&held) } else { None };
+            if self.grid_step::<FAST>(&mut lp, &mut pt, &mut x, &p, sampled, i, traj) {
+                break;
+            }
+        }
+        self.finish(&pt.acc, lp.out, metrics)
+    }
+}
+
+/// What a DSP reads at a sample (`Group::sample`): the measured position, the pressure the
+/// controller sees, the supply, the velocity x2 (for a velocity sensor), the spool and the two
+/// chambers' pressures.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Sample<const L: usize> {
+    pub(crate) y: V<L>,
+    pub(crate) x3: V<L>,
+    pub(crate) ps: V<L>,
+    pub(crate) x2: V<L>,
+    pub(crate) xv: V<L>,
+    pub(crate) pa: V<L>,
+    pub(crate) pb: V<L>,
+}
+
+/// A grid point's noise and exogenous signals (`Group::point`).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Point<const L: usize> {
+    pub(crate) noise: V<L>,
+    pub(crate) s0: Sig<L>,
+}
+
+/// The implicit stepper and the states it integrates.
+pub(crate) struct Implicit {
+    sd: Sdirk,
+    xs: Vec<f64>,
+    idx: [usize; NX],
+    n: usize,
+}
+
+/// The state of L runs between grid points, with [`Parts`]: everything the step loop carries,
+/// so that the built-in loop (`run_inner`) and a law outside the core (`external`) step the
+/// same way. Plain data only (nothing to drop, nothing handed to code out of line), so the
+/// compiler keeps it in registers in the built-in loop.
+pub(crate) struct Loop<const L: usize> {
+    pub(crate) alive: [bool; L],
+    pub(crate) out: [Outcome; L],
+    pub(crate) exo: Exo<L>,
+    /// the last grid point and the number of saved samples (divisions, done once)
+    n: usize,
+    nsave: usize,
+    save_count: usize,
+    saved: usize,
+    skip_from: usize,
+    inv_ps: V<L>,
+    keep: bool,
+    /// wide lanes' stage derivatives and stage state (k1…k4, the stage state), kept between
+    /// steps: zeroing them per step would cost more than the step's memory traffic
+    k: [X<L>; 5],
+    /// how many samples the delay line has taken
+    n_samples: usize,
+}
+
+/// The loop's parts that live in memory: the noise generators, the streamed metrics, the
+/// implicit stepper and the delay line.
+pub(crate) struct Parts<const L: usize> {
+    rng: [Rng; L],
+    pub(crate) acc: Accum<L>,
+    implicit: Option<Implicit>,
+    /// the samples of the last `delay` + 1 periods (a DSP's pipeline)
+    past: Vec<Sample<L>>,
+}
+
+impl<const L: usize> Group<L> {
+    /// The states the structure integrates; the paper's structures as constant lists, so the
+    /// compiler keeps the state in registers.
+    #[inline(always)]
+    fn act<const FAST: u8>(&self) -> &[usize] {
         const FAST_ACT: [usize; 6] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P];
         const LAG_ACT: [usize; 7] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P];
         let act: &[usize] = match FAST {
@@ -150,134 +244,248 @@ impl<const L: usize> Group<L> {
             _ => &LAG_ACT,
         };
         debug_assert_eq!(&self.active[..self.n_active], act);
-        let skip_from = (sim.t_skip / dt - 1e-9).ceil().max(0.0) as usize;
-        let mut exo = self.exo();
-        let inv_ps = 1.0 / self.plant.ps;
+        act
+    }
+
+    /// The loop at t = 0, before grid point 0 (`point`); `keep` records the signals.
+    #[inline(always)]
+    pub(crate) fn start<const FAST: u8>(&self, runs: [u64; L], keep: bool) -> (Loop<L>, Parts<L>) {
+        // the state x is kept apart: it is the initial state's (out of line) output
+        let sim = &self.sim;
+        let n_delay = if self.fl::<FAST>().delay {
+            self.s.delay + 1
+        } else {
+            1
+        };
+        let lp = Loop {
+            exo: self.exo(),
+            alive: [true; L],
+            out: [Outcome {
+                status: Status::Ok.code(),
+                t_stop: sim.t_end,
+            }; L],
+            n: sim.n_steps(),
+            nsave: sim.n_saved(),
+            save_count: 0,
+            saved: 0,
+            skip_from: (sim.t_skip / sim.dt - 1e-9).ceil().max(0.0) as usize,
+            inv_ps: 1.0 / self.plant.ps,
+            keep,
+            k: [[V::splat(0.0); NX]; 5],
+            n_samples: 0,
+        };
+        let parts = Parts {
+            rng: core::array::from_fn(|l| Rng::new(self.seeds[l], runs[l])),
+            acc: Accum::new(),
+            implicit: (sim.method == Method::Implicit).then(|| self.implicit()),
+            past: vec![Sample::default(); n_delay],
+        };
+        (lp, parts)
+    }
+
+    /// The implicit stepper: it takes the smooth part; the sign-switching differentiator (or
+    /// the sampled controller) is advanced explicitly.
+    fn implicit(&self) -> Implicit {
+        let x = self.initial_state();
         let levant = [ix::Z0, ix::Z1, ix::Z2];
-        let (mut save_count, mut ctl_count, mut saved) = (0usize, 0usize, 0usize);
-        let (mut sdirk, mut xs, mut imp_idx, mut imp_n) = (None, Vec::new(), [0usize; NX], 0);
-        if sim.method == Method::Implicit {
-            // the stepper takes the smooth part; the sign-switching differentiator (or the
-            // sampled controller) is advanced explicitly
-            for &j in act {
-                let frozen = if nc > 0 {
-                    CTRL_STATES.contains(&j)
-                } else {
-                    levant.contains(&j)
-                };
-                if !frozen {
-                    imp_idx[imp_n] = j;
-                    imp_n += 1;
-                }
+        let (mut idx, mut n) = ([0usize; NX], 0);
+        for &j in &self.active[..self.n_active] {
+            let frozen = if self.sim.control_steps() > 0 {
+                CTRL_STATES.contains(&j)
+            } else {
+                levant.contains(&j)
+            };
+            if !frozen {
+                idx[n] = j;
+                n += 1;
             }
-            let mut sd = Sdirk::new(imp_n * L, Options::default());
-            let mut scale = vec![1.0; imp_n * L];
-            for (k, &j) in imp_idx[..imp_n].iter().enumerate() {
-                for l in 0..L {
-                    let p = &self.plant;
-                    let typical = match j {
-                        ix::X1 | ix::X2 => newton_scale::MOTION,
-                        ix::X3 | ix::PS | ix::PB => p.ps.0[l],
-                        ix::XV => p.kv.0[l],
-                        ix::XVD => p.kv.0[l] * p.valve_wn.0[l],
-                        ix::P => {
-                            self.gains.l0.0[l] * self.model.m.0[l] * newton_scale::MOTION
-                                + newton_scale::FORCE_DOB
-                        }
-                        ix::R => self.gains.l3.0[l] * p.ps.0[l] + newton_scale::PRESSURE_DOB,
-                        _ => newton_scale::MOTION,
-                    };
-                    scale[k * L + l] = typical.max(x[j].0[l].abs());
-                }
-            }
-            sd.set_scale(&scale);
-            sdirk = Some(sd);
-            xs = vec![0.0; imp_n * L];
         }
-        for i in 0..=n {
-            let t = i as f64 * dt;
-            if i > 0 {
-                exo.r.iter_mut().for_each(|g| g.advance(i, dt));
-                if self.dist_sine {
-                    exo.d.advance(i, dt);
-                }
-                if f.fdist {
-                    exo.q.advance(i, dt);
-                }
-            }
-            if i & CANCEL_POLL_MASK == 0 && cancel.load(Ordering::Relaxed) {
-                for o in out.iter_mut() {
-                    *o = Outcome {
-                        status: Status::Cancelled.code(),
-                        t_stop: t,
-                    };
-                }
-                return out;
-            }
-            if self.noise_on {
-                noise = self.draw_noise(&mut rng);
-            }
-            let s0 = self.sig::<FAST>(&exo, t, At::Grid, &x);
-            let sampled = if nc > 0 {
-                if ctl_count == 0 {
-                    // discrete controller: u_k from the estimates at t_k, then Euler on them
-                    // with vs = 0 p1 is algebraic (x[PS] is not advanced): the supply, as the rhs sees it
-                    let ps_meas = if f.pump {
-                        let q = self.pump.q_scale * Self::table(&self.s.pump_flow, t, false);
-                        self.supply(true, q, x[ix::XV], &x)
-                    } else {
-                        self.plant.ps
-                    };
-                    let mut d = z;
-                    let y = self.measure::<FAST>(x[ix::X1], noise);
-                    let x3 = self.seen_pressure::<FAST>(&x);
-                    held = if f.delay {
-                        // a DSP's pipeline: the law sees the samples of `delay` periods ago
-                        // (the first sample stands in for those before it)
-                        let now = [y, x3, ps_meas, x[ix::X2]];
-                        if n_samples == 0 {
-                            past.iter_mut().for_each(|p| *p = now);
-                        }
-                        past[n_samples % n_delay] = now;
-                        let [y, x3, ps_meas, x2] = past[(n_samples + 1) % n_delay];
-                        let mut xc = x;
-                        xc[ix::X2] = x2;
-                        self.controller::<FAST>(t, false, y, x3, ps_meas, &xc, &s0.refs, &mut d)
-                    } else {
-                        self.controller::<FAST>(t, false, y, x3, ps_meas, &x, &s0.refs, &mut d)
-                    };
-                    n_samples += 1;
-                    let tc = sim.control_period;
-                    for j in CTRL_STATES {
-                        x[j] = x[j] + tc * d[j];
-                    }
-                }
-                Some(&held)
-            } else {
-                None
-            };
-            let aux = self.rhs::<FAST, true>(t, false, &x, &s0, noise, sampled, &mut k1);
-            // record the grid point; v·0 is NaN exactly when v is not finite, so one sum of
-            // such products tests every watched value at once
-            let z0 = V::splat(0.0);
-            let mut probe =
-                (x[ix::X1] * z0 + x[ix::X2] * z0) + (x[ix::X3] * z0 + aux.ctl.u * z0) + aux.ps * z0;
-            let x3 = self.seen_pressure::<FAST>(&x);
-            let lab = if f.two_chamber {
-                probe = probe + x[ix::PB] * z0;
-                Some((
-                    self.volumes(x[ix::X1]),
-                    self.plant.pt - 0.05 * aux.ps,
-                    1.05 * aux.ps,
-                ))
-            } else {
-                None
-            };
+        let mut sd = Sdirk::new(n * L, Options::default());
+        let mut scale = vec![1.0; n * L];
+        for (k, &j) in idx[..n].iter().enumerate() {
             for l in 0..L {
-                if !alive[l] {
-                    continue;
-                }
-                if probe.0[l].is_nan() {
+                let p = &self.plant;
+                let typical = match j {
+                    ix::X1 | ix::X2 => newton_scale::MOTION,
+                    ix::X3 | ix::PS | ix::PB => p.ps.0[l],
+                    ix::XV => p.kv.0[l],
+                    ix::XVD => p.kv.0[l] * p.valve_wn.0[l],
+                    ix::P => {
+                        self.gains.l0.0[l] * self.model.m.0[l] * newton_scale::MOTION
+                            + newton_scale::FORCE_DOB
+                    }
+                    ix::R => self.gains.l3.0[l] * p.ps.0[l] + newton_scale::PRESSURE_DOB,
+                    _ => newton_scale::MOTION,
+                };
+                scale[k * L + l] = typical.max(x[j].0[l].abs());
+            }
+        }
+        sd.set_scale(&scale);
+        Implicit {
+            sd,
+            xs: vec![0.0; n * L],
+            idx,
+            n,
+        }
+    }
+
+    /// Grid point i: the exogenous generators advanced to it, the noise drawn, the signals.
+    #[inline(always)]
+    pub(crate) fn point<const FAST: u8>(
+        &self,
+        lp: &mut Loop<L>,
+        pt: &mut Parts<L>,
+        x: &X<L>,
+        i: usize,
+    ) -> Point<L> {
+        let dt = self.sim.dt;
+        if i > 0 {
+            lp.exo.r.iter_mut().for_each(|g| g.advance(i, dt));
+            if self.dist_sine {
+                lp.exo.d.advance(i, dt);
+            }
+            if self.fl::<FAST>().fdist {
+                lp.exo.q.advance(i, dt);
+            }
+        }
+        let noise = if self.noise_on {
+            self.draw_noise(&mut pt.rng)
+        } else {
+            V::splat(0.0)
+        };
+        Point {
+            noise,
+            s0: self.sig::<FAST>(&lp.exo, i as f64 * dt, At::Grid, x),
+        }
+    }
+
+    /// What the law reads at the sample t (after `point`): with a delay, the samples of
+    /// `delay` periods ago (the first sample stands in for those before it). Call once per
+    /// sample: it feeds the delay line.
+    #[inline(always)]
+    pub(crate) fn sample<const FAST: u8>(
+        &self,
+        lp: &mut Loop<L>,
+        pt: &mut Parts<L>,
+        x: &X<L>,
+        p: &Point<L>,
+        t: f64,
+    ) -> Sample<L> {
+        let f = self.fl::<FAST>();
+        // with the pump p1 is algebraic (x[PS] is not advanced): the supply, as the rhs sees it
+        let ps = if f.pump {
+            let q = self.pump.q_scale * Self::table(&self.s.pump_flow, t, false);
+            self.supply(true, q, x[ix::XV], x)
+        } else {
+            self.plant.ps
+        };
+        let now = Sample {
+            y: self.measure::<FAST>(x[ix::X1], p.noise),
+            x3: self.seen_pressure::<FAST>(x),
+            ps,
+            x2: x[ix::X2],
+            xv: x[ix::XV],
+            pa: x[ix::X3],
+            pb: x[ix::PB],
+        };
+        if !f.delay {
+            return now;
+        }
+        let past = &mut pt.past;
+        let nd = past.len();
+        if lp.n_samples == 0 {
+            past.iter_mut().for_each(|p| *p = now);
+        }
+        past[lp.n_samples % nd] = now;
+        lp.n_samples += 1;
+        past[lp.n_samples % nd]
+    }
+
+    /// The estimators' Euler step over one control period, from their rates at the sample.
+    #[inline(always)]
+    pub(crate) fn estimators_step(&self, x: &mut X<L>, d: &X<L>) {
+        let tc = self.sim.control_period;
+        for j in CTRL_STATES {
+            x[j] = x[j] + tc * d[j];
+        }
+    }
+
+    /// Records grid point i (probe, status, metrics, the saved signals) and integrates to
+    /// i + 1, the law held where `sampled`. True when the run has ended (t_end, every lane
+    /// stopped, or the implicit stepper failed).
+    #[inline(always)]
+    pub(crate) fn grid_step<const FAST: u8>(
+        &self,
+        lp: &mut Loop<L>,
+        pt: &mut Parts<L>,
+        x: &mut X<L>,
+        p: &Point<L>,
+        sampled: Option<&Ctl<L>>,
+        i: usize,
+        traj: &mut [f64],
+    ) -> bool {
+        let f = self.fl::<FAST>();
+        let sim = &self.sim;
+        let dt = sim.dt;
+        let t = i as f64 * dt;
+        let act = self.act::<FAST>();
+        let Loop {
+            alive,
+            out,
+            exo,
+            n,
+            nsave,
+            save_count,
+            saved,
+            skip_from,
+            inv_ps,
+            keep,
+            k,
+            ..
+        } = lp;
+        let Parts { acc, implicit, .. } = pt;
+        let (noise, s0) = (p.noise, &p.s0);
+        // one lane's stages are fresh locals each step (rhs writes every active state's
+        // derivative), which the compiler keeps in registers
+        let mut one;
+        let [k1, k2, k3, k4, tmp] = if L == 1 {
+            one = [[V::splat(0.0); NX]; 5];
+            &mut one
+        } else {
+            k
+        };
+        let aux = self.rhs::<FAST, true>(t, false, x, s0, noise, sampled, k1);
+        // record the grid point; v·0 is NaN exactly when v is not finite, so one sum of
+        // such products tests every watched value at once
+        let z0 = V::splat(0.0);
+        let mut probe =
+            (x[ix::X1] * z0 + x[ix::X2] * z0) + (x[ix::X3] * z0 + aux.ctl.u * z0) + aux.ps * z0;
+        let x3 = self.seen_pressure::<FAST>(x);
+        let lab = if f.two_chamber {
+            probe = probe + x[ix::PB] * z0;
+            Some((
+                self.volumes(x[ix::X1]),
+                self.plant.pt - 0.05 * aux.ps,
+                1.05 * aux.ps,
+            ))
+        } else {
+            None
+        };
+        for l in 0..L {
+            if !alive[l] {
+                continue;
+            }
+            if probe.0[l].is_nan() {
+                alive[l] = false;
+                out[l] = Outcome {
+                    status: Status::NonFinite.code(),
+                    t_stop: t,
+                };
+                continue;
+            }
+            if let Some(((va, vb), lo, hi)) = lab {
+                if va.0[l] <= 0.0 || vb.0[l] <= 0.0 {
+                    // a chamber emptied: the model has no meaning past here
                     alive[l] = false;
                     out[l] = Outcome {
                         status: Status::NonFinite.code(),
@@ -285,152 +493,153 @@ impl<const L: usize> Group<L> {
                     };
                     continue;
                 }
-                if let Some(((va, vb), lo, hi)) = lab {
-                    if va.0[l] <= 0.0 || vb.0[l] <= 0.0 {
-                        // a chamber emptied: the model has no meaning past here
-                        alive[l] = false;
-                        out[l] = Outcome {
-                            status: Status::NonFinite.code(),
-                            t_stop: t,
-                        };
-                        continue;
-                    }
-                    let (pa, pb) = (x[ix::X3].0[l], x[ix::PB].0[l]);
-                    let (lo, hi) = (lo.0[l], hi.0[l]);
-                    let out_of = pa < lo || pa > hi || pb < lo || pb > hi;
-                    if out_of && out[l].status == Status::Ok.code() {
-                        out[l].status = Status::PressureRange.code();
-                    }
-                } else if x3.0[l].abs() > aux.ps.0[l].abs() && out[l].status == Status::Ok.code() {
+                let (pa, pb) = (x[ix::X3].0[l], x[ix::PB].0[l]);
+                let (lo, hi) = (lo.0[l], hi.0[l]);
+                let out_of = pa < lo || pa > hi || pb < lo || pb > hi;
+                if out_of && out[l].status == Status::Ok.code() {
                     out[l].status = Status::PressureRange.code();
                 }
+            } else if x3.0[l].abs() > aux.ps.0[l].abs() && out[l].status == Status::Ok.code() {
+                out[l].status = Status::PressureRange.code();
             }
-            let e = x[ix::X1] - aux.refs.yd;
-            if i >= skip_from {
-                let ps_inv = if f.pump { 1.0 / aux.ps } else { inv_ps };
-                acc.add(e, &aux, x[ix::X2], x3, ps_inv);
-            }
-            // countdowns instead of i % n: an integer division per step costs more than the record
-            let save_now = save_count == 0;
-            save_count = if save_now { se - 1 } else { save_count - 1 };
-            if nc > 0 {
-                ctl_count = if ctl_count == 0 {
-                    nc - 1
-                } else {
-                    ctl_count - 1
-                };
-            }
-            if keep && save_now {
-                let kk = saved;
-                saved += 1;
-                let [v1, v2, v3] = self.lyapunov(&x, &aux);
-                let (pa, pb) = if f.two_chamber {
-                    (x[ix::X3], x[ix::PB])
-                } else {
-                    (V::splat(0.0), V::splat(0.0))
-                };
-                let sig: [V<L>; SIGNALS.len()] = [
-                    x[ix::X1],
-                    x[ix::X2],
-                    x3,
-                    aux.xv,
-                    aux.refs.yd,
-                    e,
-                    aux.ctl.u,
-                    aux.ctl.v_hat,
-                    aux.d,
-                    aux.ctl.d_hat,
-                    aux.ctl.d3_hat,
-                    v1,
-                    v2,
-                    v3,
-                    aux.ps,
-                    aux.qs,
-                    pa,
-                    pb,
-                ];
-                for l in 0..L {
-                    if alive[l] {
-                        let base = l * ns * nsave;
-                        for (s, v) in sig.iter().enumerate() {
-                            traj[base + s * nsave + kk] = v.0[l];
-                        }
+        }
+        let e = x[ix::X1] - aux.refs.yd;
+        if i >= *skip_from {
+            let ps_inv = if f.pump { 1.0 / aux.ps } else { *inv_ps };
+            acc.add(e, &aux, x[ix::X2], x3, ps_inv);
+        }
+        // countdowns instead of i % n: an integer division per step costs more than the record
+        let save_now = *save_count == 0;
+        *save_count = if save_now {
+            sim.save_every - 1
+        } else {
+            *save_count - 1
+        };
+        if *keep && save_now {
+            let (nsave, ns) = (*nsave, SIGNALS.len());
+            debug_assert!(traj.len() == L * ns * nsave);
+            let kk = *saved;
+            *saved += 1;
+            let [v1, v2, v3] = self.lyapunov(x, &aux);
+            let (pa, pb) = if f.two_chamber {
+                (x[ix::X3], x[ix::PB])
+            } else {
+                (V::splat(0.0), V::splat(0.0))
+            };
+            let sig: [V<L>; SIGNALS.len()] = [
+                x[ix::X1],
+                x[ix::X2],
+                x3,
+                aux.xv,
+                aux.refs.yd,
+                e,
+                aux.ctl.u,
+                aux.ctl.v_hat,
+                aux.d,
+                aux.ctl.d_hat,
+                aux.ctl.d3_hat,
+                v1,
+                v2,
+                v3,
+                aux.ps,
+                aux.qs,
+                pa,
+                pb,
+            ];
+            for l in 0..L {
+                if alive[l] {
+                    let base = l * ns * nsave;
+                    for (s, v) in sig.iter().enumerate() {
+                        traj[base + s * nsave + kk] = v.0[l];
                     }
-                }
-            }
-            if i == n || !alive.iter().any(|&a| a) {
-                break;
-            }
-            match sim.method {
-                Method::Euler => {
-                    explicit::euler(&mut x, act, V::splat(h), &k1);
-                }
-                Method::Implicit => {
-                    let sd = sdirk
-                        .as_mut()
-                        .expect("stepper built for the implicit method");
-                    let mut sys = ImplicitLoop {
-                        g: self,
-                        x,
-                        dx: z,
-                        idx: imp_idx,
-                        n: imp_n,
-                        noise,
-                        held: sampled.copied(),
-                    };
-                    sys.gather(&x, &mut xs);
-                    if sd.step(&mut sys, t, h, &mut xs).is_err() {
-                        for l in 0..L {
-                            if alive[l] {
-                                alive[l] = false;
-                                out[l] = Outcome {
-                                    status: Status::NonFinite.code(),
-                                    t_stop: t,
-                                };
-                            }
-                        }
-                        break;
-                    }
-                    sys.scatter(&xs);
-                    x = sys.x;
-                    if nc == 0 {
-                        for j in levant {
-                            if act.contains(&j) {
-                                x[j] = x[j] + h * k1[j];
-                            }
-                        }
-                    }
-                }
-                Method::Rk4 => {
-                    let t1 = (i + 1) as f64 * dt;
-                    let th = t + 0.5 * h;
-                    let sh = self.sig::<FAST>(&exo, th, At::Half, &x);
-                    // fused: the stage sums are on the loop's critical path
-                    let hh = V::splat(0.5 * h);
-                    explicit::stage_state(&mut tmp, &x, act, hh, &k1, ix::X3, &aux.dx3);
-                    let sh = if f.filtered {
-                        self.sig::<FAST>(&exo, th, At::Half, &tmp)
-                    } else {
-                        sh
-                    };
-                    let a2 = self.rhs::<FAST, false>(th, false, &tmp, &sh, noise, sampled, &mut k2);
-                    explicit::stage_state(&mut tmp, &x, act, hh, &k2, ix::X3, &a2.dx3);
-                    let sh = if f.filtered {
-                        self.sig::<FAST>(&exo, th, At::Half, &tmp)
-                    } else {
-                        sh
-                    };
-                    let a3 = self.rhs::<FAST, false>(th, false, &tmp, &sh, noise, sampled, &mut k3);
-                    explicit::stage_state(&mut tmp, &x, act, V::splat(h), &k3, ix::X3, &a3.dx3);
-                    let s1 = self.sig::<FAST>(&exo, t1, At::End, &tmp);
-                    let a4 = self.rhs::<FAST, false>(t1, true, &tmp, &s1, noise, sampled, &mut k4);
-                    explicit::rk4_update(&mut x, act, h, [&k1, &k2, &k3, &k4], ix::X3, &a4.dx3);
                 }
             }
         }
+        if i == *n || !alive.iter().any(|&a| a) {
+            return true;
+        }
+        let h = dt;
+        match sim.method {
+            Method::Euler => {
+                explicit::euler(x, act, V::splat(h), k1);
+            }
+            Method::Implicit => {
+                let imp = implicit
+                    .as_mut()
+                    .expect("stepper built for the implicit method");
+                let mut sys = ImplicitLoop {
+                    g: self,
+                    x: *x,
+                    dx: [V::splat(0.0); NX],
+                    idx: imp.idx,
+                    n: imp.n,
+                    noise,
+                    held: sampled.copied(),
+                };
+                sys.gather(x, &mut imp.xs);
+                if imp.sd.step(&mut sys, t, h, &mut imp.xs).is_err() {
+                    for l in 0..L {
+                        if alive[l] {
+                            alive[l] = false;
+                            out[l] = Outcome {
+                                status: Status::NonFinite.code(),
+                                t_stop: t,
+                            };
+                        }
+                    }
+                    return true;
+                }
+                sys.scatter(&imp.xs);
+                *x = sys.x;
+                if sampled.is_none() {
+                    for j in [ix::Z0, ix::Z1, ix::Z2] {
+                        if act.contains(&j) {
+                            x[j] = x[j] + h * k1[j];
+                        }
+                    }
+                }
+            }
+            Method::Rk4 => {
+                let t1 = (i + 1) as f64 * dt;
+                let th = t + 0.5 * h;
+                let sh = self.sig::<FAST>(exo, th, At::Half, x);
+                // fused: the stage sums are on the loop's critical path
+                let hh = V::splat(0.5 * h);
+                explicit::stage_state(tmp, x, act, hh, k1, ix::X3, &aux.dx3);
+                let sh = if f.filtered {
+                    self.sig::<FAST>(exo, th, At::Half, tmp)
+                } else {
+                    sh
+                };
+                let a2 = self.rhs::<FAST, false>(th, false, tmp, &sh, noise, sampled, k2);
+                explicit::stage_state(tmp, x, act, hh, k2, ix::X3, &a2.dx3);
+                let sh = if f.filtered {
+                    self.sig::<FAST>(exo, th, At::Half, tmp)
+                } else {
+                    sh
+                };
+                let a3 = self.rhs::<FAST, false>(th, false, tmp, &sh, noise, sampled, k3);
+                explicit::stage_state(tmp, x, act, V::splat(h), k3, ix::X3, &a3.dx3);
+                let s1 = self.sig::<FAST>(exo, t1, At::End, tmp);
+                let a4 = self.rhs::<FAST, false>(t1, true, tmp, &s1, noise, sampled, k4);
+                explicit::rk4_update(x, act, h, [&*k1, &*k2, &*k3, &*k4], ix::X3, &a4.dx3);
+            }
+        }
+        false
+    }
+
+    /// Each lane's metrics (METRICS order) into `metrics` ([lane][metric]) and its outcome.
+    /// (The loop's parts by value or on the heap: a reference to the loop itself would keep
+    /// its state out of registers.)
+    pub(crate) fn finish(
+        &self,
+        acc: &Accum<L>,
+        out: [Outcome; L],
+        metrics: &mut [f64],
+    ) -> [Outcome; L] {
+        let nm = METRICS.len();
         for l in 0..L {
-            let m = &mut metrics[l * METRICS.len()..(l + 1) * METRICS.len()];
-            acc.write(l, dt, out[l], m);
+            acc.write(l, self.sim.dt, out[l], &mut metrics[l * nm..(l + 1) * nm]);
         }
         out
     }
