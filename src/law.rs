@@ -95,7 +95,7 @@ pub struct ServoStepper {
     n_saved: usize,
     times: Vec<f64>,
     steps_per_period: usize,
-    offered: [bool; 8],
+    offered: [bool; MEAS.len()],
     meas_buf: Vec<f64>,
     refs_buf: Vec<f64>,
     u_buf: Vec<f64>,

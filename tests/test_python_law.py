@@ -310,17 +310,116 @@ def test_dask_workers_load_the_law_by_path(tmp_path):
     pd.testing.assert_frame_equal(remote, local, check_exact=True)
 
 
-@pytest.mark.parametrize("key, value", [("plant.cylinder", "two-chamber"), ("sim.delay", 1),
-                                        ("noise.position_quant", 1e-6)])
-def test_lab_sensor_pipeline_is_refused_for_python_laws(key, value):
-    # the per-period stepper does not carry quantisation, delay or the two-chamber checks yet
-    sc = paper(**{"sim.t_end": 0.01, "sim.t_skip": 0.0, key: value})
-    with pytest.raises(ehpy.ScenarioError, match="not yet supported with a law written in Python"):
-        ehpy.simulate(sc, controller=lambda t, meas, ref, state: 0.0)
+# ---------------------------------------------------------------------------------------------
+# the lab plant (docs/model.md): two chambers, quantised position, measurement delay
 
 
-def test_lab_sensor_pipeline_is_refused_in_batch_overrides():
-    sc = paper(**{"sim.t_end": 0.01, "sim.t_skip": 0.0})
-    with pytest.raises(ehpy.ScenarioError, match="noise.position_quant"):
-        ehpy.simulate_batch(sc, {"noise.position_quant": np.array([0.0, 1e-6])},
-                            controller=lambda t, meas, ref, state: np.zeros(2))
+def lab(**over):
+    return ehpy.Scenario.builtin("lab-servo").replace(**{"sim.t_end": 0.6, "sim.t_skip": 0.1, **over})
+
+
+def lab_law(sc):
+    # the controller's model is the load-pressure one fitted to the cylinder (ap = aa, vt = va0 + vb0)
+    return Backstepping(**{k: float(sc.get(f"plant.{k}")) for k in ("m", "k", "b", "ap", "beta_e", "vt", "ctl", "w",
+                                                                  "rho", "cd", "kv", "ps")})
+
+
+class Recorder:
+    """Keeps every sample's meas (copies) and returns the wrapped law's u."""
+
+    def __init__(self, law=None):
+        self.law = law
+
+    def reset(self, n_runs):
+        self.meas = []
+
+    def __call__(self, t, meas, ref, state):
+        self.meas.append({k: np.array(v, copy=True) for k, v in meas.items()})
+        return self.law(t, meas, ref, state) if self.law else 0.0
+
+    def series(self, name):
+        return np.array([m[name] for m in self.meas])
+
+
+@pytest.mark.filterwarnings("ignore::ehpy.guidance.StepSizeWarning")
+def test_paper_law_in_python_equals_the_builtin_law_on_the_lab_servo():
+    # two chambers, friction, a 150 Hz valve, end stops, a 16-bit sensor, one period of delay
+    sc = lab()
+    assert sc.get("plant.cylinder") == "two-chamber" and sc.get("sim.delay") == 1
+    assert sc.get("noise.position_quant") > 0
+    ref = ehpy.simulate(sc, force=True)
+    r = ehpy.simulate(sc, controller=lab_law(sc))
+    assert r.status == ref.status == 0
+    assert np.max(np.abs(r["x1"] - ref["x1"])) <= 1e-9
+    for s in ("pa", "pb"):
+        assert np.max(np.abs(r[s] - ref[s])) <= 1e-6 * np.max(np.abs(ref[s]))
+    assert r.metrics["rmse_e"] == pytest.approx(ref.metrics["rmse_e"], rel=1e-6)
+    m = np.linspace(8.0, 14.0, 18)  # 16 lanes and 2 alone
+    b0 = ehpy.simulate_batch(sc.replace(**{"sim.force": True}), {"plant.m": m}, keep="trajectories")
+    b1 = ehpy.simulate_batch(sc, {"plant.m": m}, keep="trajectories", controller=lab_law(sc))
+    assert (b1.status == 0).all() and (b0.status == 0).all()
+    assert np.max(np.abs(b1["x1"] - b0["x1"])) <= 1e-9
+
+
+def test_a_lab_law_reads_the_chamber_pressures_and_the_load_pressure():
+    sc = lab(**{"sim.delay": 0, "noise.position_quant": 0.0, "sim.t_end": 0.05, "sim.t_skip": 0.0})
+    rec = Recorder(lab_law(sc))
+    r = ehpy.simulate(sc, controller=rec)
+    assert {"pa", "pb", "xv"} <= set(rec.meas[0])
+    # samples every control period = every saved point (save_every = control_steps here)
+    pa, pb, x3 = rec.series("pa"), rec.series("pb"), rec.series("x3")
+    np.testing.assert_array_equal(pa, r["pa"])
+    np.testing.assert_array_equal(pb, r["pb"])
+    ratio = sc.get("plant.ab") / sc.get("plant.aa")
+    np.testing.assert_array_equal(x3, r["x3"])  # the load pressure the built-in law sees
+    np.testing.assert_allclose(x3, r["pa"] - ratio * r["pb"], rtol=1e-12, atol=1e-3)
+    # the load-pressure cylinder offers neither
+    rec0 = Recorder()
+    ehpy.simulate(paper(**{"sim.t_end": 0.001, "sim.t_skip": 0.0}), controller=rec0)
+    assert "pa" not in rec0.meas[0] and "pb" not in rec0.meas[0]
+
+
+def test_quantised_y_takes_only_multiples_of_q():
+    q = 1e-6
+    sc = paper(**{"sim.t_end": 0.2, "sim.t_skip": 0.0, "noise.position_quant": q, "noise.position_std": 3e-7})
+    rec = Recorder(Backstepping())
+    r = ehpy.simulate(sc, controller=rec)
+    assert r.status == 0
+    y = rec.series("y")
+    k = y / q
+    np.testing.assert_allclose(k, np.round(k), rtol=0, atol=1e-6)
+    assert len(np.unique(k)) > 100  # the reference sweeps many levels
+    # in a batch too, each run with its own q
+    qs = np.array([1e-6, 2.5e-6, 1e-5])
+    recb = Recorder(Backstepping())
+    ehpy.simulate_batch(sc, {"noise.position_quant": qs}, controller=recb)
+    kb = recb.series("y") / qs
+    np.testing.assert_allclose(kb, np.round(kb), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("j", [1, 3])
+def test_a_delay_of_j_periods_is_an_exact_shift_of_what_the_law_sees(j):
+    # noise off: y = x1 at the samples; the saved grid is the sample grid
+    base = lab(**{"sim.t_end": 0.1, "sim.t_skip": 0.0, "noise.position_quant": 0.0})
+    got = {}
+    for d in (0, j):
+        rec = Recorder(lab_law(base))
+        r = ehpy.simulate(base.replace(**{"sim.delay": d}), controller=rec)
+        assert r.status == 0
+        got[d] = (rec, r)
+    rec, r = got[j]
+    x1 = r["x1"]
+    y = rec.series("y")
+    assert len(y) == len(x1)
+    # the sample k reads the plant at k - j (the first sample stands in for those before it)
+    np.testing.assert_array_equal(y[j:], x1[:-j])
+    np.testing.assert_array_equal(y[:j], np.full(j, x1[0]))
+    for s in ("pa", "pb"):
+        np.testing.assert_array_equal(rec.series(s)[j:], r[s][:-j])
+    # the same law without the delay sees the undelayed plant
+    np.testing.assert_array_equal(got[0][0].series("y"), got[0][1]["x1"])
+    # quantised and delayed: q·round(x1/q) of j periods ago
+    q = 1.5259e-6
+    recq = Recorder(lab_law(base))
+    rq = ehpy.simulate(base.replace(**{"sim.delay": j, "noise.position_quant": q}), controller=recq)
+    np.testing.assert_array_equal(recq.series("y")[j:], q * np.round(rq["x1"][:-j] / q))

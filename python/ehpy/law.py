@@ -119,10 +119,6 @@ def _split(out: Any, name: str, t: float) -> tuple[Any, dict[str, Any] | None]:
     return out, None
 
 
-#: keys whose non-default values a Python law cannot run with yet, with the value it needs
-_NOT_YET: dict[str, Any] = {"plant.cylinder": "load-pressure", "sim.delay": 0, "noise.position_quant": 0.0}
-
-
 def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.ndarray], n: int, keep: bool,
             threads: int | None = None, first_index: int = 0, batch: bool = True,
             name: str | None = None) -> Result | BatchResult:
@@ -144,14 +140,6 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     if not cp > 0:
         raise ScenarioError(sc.source, "sim.control_period", cp,
                             "a law written in Python runs at the control period: set it > 0 (a multiple of sim.dt)")
-    # the per-period stepper does not yet carry the lab plant's sensor pipeline and chamber checks
-    # (docs/laws.md): refuse them rather than run a law on measurements it would not see on the rig
-    for key, off in _NOT_YET.items():
-        vals = [sc.get(key)] + ([float(v) for v in np.unique(overrides[key])] if key in overrides else [])
-        bad = [v for v in vals if v != off]
-        if bad:
-            raise ScenarioError(sc.source, key, bad[0], f"not yet supported with a law written in Python "
-                                f"(allowed: {off!r}); use a built-in controller for it")
     name = name or law_name(law)
     numbers, texts, tables = sc.core_args()
     core: dict[str, np.ndarray] = {}
