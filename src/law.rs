@@ -4,7 +4,7 @@
 
 use crate::convert::batch_values;
 use crate::servo::servo_config;
-use crate::threads::pool;
+use crate::threads::Team;
 use ehcore::batch::LANES;
 use ehcore::closed_loop::external::{offered, External, MEAS, REFS};
 use ehcore::closed_loop::SIGNALS;
@@ -17,10 +17,8 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, P
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyFloat, PyList};
-use rayon::prelude::*;
-use std::sync::Arc;
 
-/// Run-steps per period above which a period is spread over the pool (about 50 µs of work;
+/// Run-steps per period above which a period is spread over the team (about 50 µs of work;
 /// below, a hand-off to the workers costs more than it saves).
 const PARALLEL_STEPS: usize = 1_500;
 
@@ -105,8 +103,17 @@ pub struct ServoStepper {
     meas_dict: Option<Py<PyDict>>,
     refs_dict: Option<Py<PyDict>>,
     invalid: Vec<(usize, String)>,
-    pool: Arc<rayon::ThreadPool>,
+    /// threads asked for (None: one per core); the team starts on the first period that
+    /// is worth spreading
+    threads: usize,
+    team: Option<Team>,
 }
+
+/// The groups, shared with the team's workers: each worker steps its own groups only.
+struct Shared(*mut Lanes);
+// SAFETY: every group is touched by exactly one thread per period (`Team::run` hands each part
+// out once).
+unsafe impl Sync for Shared {}
 
 fn config_for(
     base: &ServoConfig,
@@ -278,7 +285,14 @@ impl ServoStepper {
             meas_dict: meas_dict.map(Bound::unbind),
             refs_dict: refs_dict.map(Bound::unbind),
             invalid,
-            pool: pool(threads)?,
+            threads: threads
+                .unwrap_or_else(|| {
+                    std::thread::available_parallelism()
+                        .map(|n| n.get())
+                        .unwrap_or(1)
+                })
+                .max(1),
+            team: None,
             groups,
         };
         me.write_out(py)?;
@@ -360,23 +374,35 @@ impl ServoStepper {
         }
         let work = self.n * self.steps_per_period;
         let u_buf = &self.u_buf;
-        let groups = &mut self.groups;
-        let step = |(k, g): (usize, &mut Lanes)| {
-            let w = g.width();
-            g.advance(u_buf, k * w);
-        };
-        if groups.len() == 1 {
-            let g = &mut groups[0];
-            if work > PARALLEL_STEPS {
-                py.detach(|| step((0, g)));
-            } else {
-                step((0, g));
+        let n_threads = self.threads.min(self.groups.len());
+        if work > PARALLEL_STEPS && n_threads > 1 {
+            if self.team.as_ref().map(Team::size) != Some(n_threads) {
+                self.team = Some(Team::new(n_threads)?);
             }
-        } else if work > PARALLEL_STEPS && self.pool.current_num_threads() > 1 {
-            let pool = &self.pool;
-            py.detach(|| pool.install(|| groups.par_iter_mut().enumerate().for_each(step)));
+            let team = self.team.as_ref().expect("team just made");
+            let shared = Shared(self.groups.as_mut_ptr());
+            let job = |k: usize| {
+                let sh = &shared;
+                // SAFETY: k < len, and the team hands each part to exactly one thread
+                let g = unsafe { &mut *sh.0.add(k) };
+                let width = g.width();
+                g.advance(u_buf, k * width);
+            };
+            let parts = self.groups.len();
+            py.detach(|| team.run(parts, &job));
         } else {
-            py.detach(|| groups.iter_mut().enumerate().for_each(step));
+            let groups = &mut self.groups;
+            let mut step = || {
+                for (k, g) in groups.iter_mut().enumerate() {
+                    let w = g.width();
+                    g.advance(u_buf, k * w);
+                }
+            };
+            if work > PARALLEL_STEPS {
+                py.detach(step);
+            } else {
+                step();
+            }
         }
         if self.all_done() {
             return Ok(None);

@@ -4,7 +4,7 @@
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
@@ -89,5 +89,148 @@ pub(crate) fn run_detached<T: Send>(
     match err {
         Some(e) => Err(e),
         None => Ok(out),
+    }
+}
+
+/// Persistent workers for work handed out many times a second (a Python law's batch: one
+/// hand-off per control period). A hand-off is a list of parts that the caller and the workers
+/// claim one at a time, so the caller does every part a busy or descheduled worker does not
+/// take (never slower than one thread, on a loaded machine too). Between hand-offs a worker
+/// spins briefly, then yields, then naps, so an idle team costs next to nothing.
+pub(crate) struct Team {
+    shared: Arc<TeamShared>,
+    handles: Vec<std::thread::JoinHandle<()>>,
+}
+
+struct TeamShared {
+    /// (hand-off number << 32) | the next part to claim
+    ticket: AtomicU64,
+    /// parts in the current hand-off
+    parts: AtomicUsize,
+    /// parts finished in the current hand-off
+    finished: AtomicUsize,
+    quit: AtomicBool,
+    /// the current job: a pointer to a `&(dyn Fn(usize) + Sync)` that lives until every part
+    /// is finished
+    job: AtomicPtr<()>,
+}
+
+type Job<'a> = &'a (dyn Fn(usize) + Sync);
+
+/// Waits until `ready()`: spins about `spin` first, then yields, then naps (100 µs).
+fn wait_until(ready: impl Fn() -> bool, spin: Duration) {
+    let t0 = std::time::Instant::now();
+    let mut k = 0u32;
+    while !ready() {
+        k = k.wrapping_add(1);
+        if k % 64 != 0 {
+            std::hint::spin_loop();
+            continue;
+        }
+        let waited = t0.elapsed();
+        if waited < spin {
+            std::hint::spin_loop();
+        } else if waited < spin * 20 {
+            std::thread::yield_now();
+        } else {
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+}
+
+impl TeamShared {
+    /// Claims and runs parts of hand-off `epoch` until none is left.
+    fn work(&self, epoch: u64) {
+        loop {
+            let t = self.ticket.load(Ordering::Acquire);
+            let (e, i) = (t >> 32, (t & 0xffff_ffff) as usize);
+            if e != epoch || i >= self.parts.load(Ordering::Acquire) {
+                return;
+            }
+            if self
+                .ticket
+                .compare_exchange_weak(t, t + 1, Ordering::AcqRel, Ordering::Acquire)
+                .is_err()
+            {
+                continue;
+            }
+            // SAFETY: part i of this hand-off is claimed and not yet finished, so the caller is
+            // still inside `Team::run`, which keeps the job alive
+            let job: Job<'_> = unsafe { *(self.job.load(Ordering::Acquire) as *const Job<'_>) };
+            // a panic still counts the part finished, so the caller never waits forever
+            let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(i)));
+            self.finished.fetch_add(1, Ordering::AcqRel);
+        }
+    }
+}
+
+impl Team {
+    /// `n` threads in all: the caller and `n - 1` workers.
+    pub(crate) fn new(n: usize) -> PyResult<Self> {
+        let shared = Arc::new(TeamShared {
+            ticket: AtomicU64::new(0),
+            parts: AtomicUsize::new(0),
+            finished: AtomicUsize::new(0),
+            quit: AtomicBool::new(false),
+            job: AtomicPtr::new(std::ptr::null_mut()),
+        });
+        let mut handles = Vec::new();
+        for w in 1..n.max(1) {
+            let s = shared.clone();
+            let h = std::thread::Builder::new()
+                .name(format!("ehpy-law-{w}"))
+                .spawn(move || {
+                    let mut seen = 0;
+                    loop {
+                        wait_until(
+                            || s.ticket.load(Ordering::Acquire) >> 32 != seen,
+                            Duration::from_micros(100),
+                        );
+                        if s.quit.load(Ordering::Acquire) {
+                            return;
+                        }
+                        seen = s.ticket.load(Ordering::Acquire) >> 32;
+                        s.work(seen);
+                    }
+                })
+                .map_err(|e| PyValueError::new_err(format!("cannot start a worker thread: {e}")))?;
+            handles.push(h);
+        }
+        Ok(Self { shared, handles })
+    }
+
+    /// Threads in the team (the caller included).
+    pub(crate) fn size(&self) -> usize {
+        self.handles.len() + 1
+    }
+
+    /// Runs `job(k)` for the parts k = 0 … parts − 1, on the caller and whichever workers
+    /// are free, and returns when every part is done.
+    pub(crate) fn run(&self, parts: usize, job: Job<'_>) {
+        let s = &self.shared;
+        let epoch = (s.ticket.load(Ordering::Acquire) >> 32) + 1;
+        s.finished.store(0, Ordering::Relaxed);
+        s.parts.store(parts, Ordering::Relaxed);
+        s.job
+            .store(&job as *const Job<'_> as *mut (), Ordering::Release);
+        s.ticket.store(epoch << 32, Ordering::Release);
+        s.work(epoch);
+        // only parts a worker is in the middle of are left
+        wait_until(
+            || s.finished.load(Ordering::Acquire) == parts,
+            Duration::from_millis(1),
+        );
+    }
+}
+
+impl Drop for Team {
+    fn drop(&mut self) {
+        let s = &self.shared;
+        s.quit.store(true, Ordering::Release);
+        let epoch = (s.ticket.load(Ordering::Acquire) >> 32) + 1;
+        s.ticket.store(epoch << 32, Ordering::Release);
+        for h in self.handles.drain(..) {
+            let _ = h.join();
+        }
     }
 }
