@@ -123,7 +123,7 @@ fn wait_until(ready: impl Fn() -> bool, spin: Duration) {
     let mut k = 0u32;
     while !ready() {
         k = k.wrapping_add(1);
-        if k % 64 != 0 {
+        if !k.is_multiple_of(64) {
             std::hint::spin_loop();
             continue;
         }

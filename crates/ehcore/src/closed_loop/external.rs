@@ -137,9 +137,7 @@ impl<const L: usize> External<L> {
     pub fn measure(&self, meas: &mut [f64], refs: &mut [f64], stride: usize, at: usize) {
         let m = &self.m;
         let (v, v_hat, d_hat, d3_hat) = self.estimates();
-        let rows = [
-            m.y, m.x3, m.ps, m.xv, v, v_hat, d_hat, d3_hat, m.pa, m.pb,
-        ];
+        let rows = [m.y, m.x3, m.ps, m.xv, v, v_hat, d_hat, d3_hat, m.pa, m.pb];
         let r = &self.p.s0.refs;
         let rr = [r.yd, r.yd1, r.yd2, r.yd3];
         for l in 0..L.min(stride - at) {
