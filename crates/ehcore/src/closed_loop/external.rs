@@ -218,8 +218,8 @@ impl<const L: usize> External<L> {
                 self.p = g.point::<0>(&mut self.lp, &mut self.pt, &self.x, self.i);
             }
             let (lp, pt, x) = (&mut self.lp, &mut self.pt, &mut self.x);
-            let held = Some(&self.held);
-            if g.grid_step::<0>(lp, pt, x, &self.p, held, self.i, &mut self.traj) {
+            let held = &self.held;
+            if g.grid_step::<0>(lp, pt, x, &self.p, held, true, self.i, &mut self.traj) {
                 self.done = true;
                 return true;
             }

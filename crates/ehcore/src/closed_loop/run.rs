@@ -160,8 +160,7 @@ impl<const L: usize> Group<L> {
                     ctl_count - 1
                 };
             }
-            let sampled = if nc > 0 { Some(&held) } else { None };
-            if self.grid_step::<FAST>(&mut lp, &mut pt, &mut x, &p, sampled, i, traj) {
+            if self.grid_step::<FAST>(&mut lp, &mut pt, &mut x, &p, &held, nc > 0, i, traj) {
                 break;
             }
         }
@@ -420,7 +419,8 @@ impl<const L: usize> Group<L> {
         pt: &mut Parts<L>,
         x: &mut X<L>,
         p: &Point<L>,
-        sampled: Option<&Ctl<L>>,
+        held: &Ctl<L>,
+        sampled: bool,
         i: usize,
         traj: &mut [f64],
     ) -> bool {
@@ -445,6 +445,7 @@ impl<const L: usize> Group<L> {
         } = lp;
         let Parts { acc, implicit, .. } = pt;
         let (noise, s0) = (p.noise, &p.s0);
+        let sampled = if sampled { Some(held) } else { None };
         // one lane's stages are fresh locals each step (rhs writes every active state's
         // derivative), which the compiler keeps in registers
         let mut one;
