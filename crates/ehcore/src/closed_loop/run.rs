@@ -197,10 +197,11 @@ pub(crate) struct Implicit {
     n: usize,
 }
 
-/// The state of L runs between grid points, with [`Parts`]: everything the step loop carries,
-/// so that the built-in loop (`run_inner`) and a law outside the core (`external`) step the
-/// same way. Plain data only (nothing to drop, nothing handed to code out of line), so the
-/// compiler keeps it in registers in the built-in loop.
+/// The state of L runs between grid points, with [`Parts`], the state x, the grid point
+/// ([`Point`]) and the held law, which the caller keeps: everything the step loop carries, so
+/// that the built-in loop (`run_inner`) and a law outside the core (`external`) step the same
+/// way. Plain data only (nothing to drop, nothing handed to code out of line): a struct the
+/// compiler must keep in memory would slow the built-in loop.
 pub(crate) struct Loop<const L: usize> {
     pub(crate) alive: [bool; L],
     pub(crate) out: [Outcome; L],
@@ -214,7 +215,7 @@ pub(crate) struct Loop<const L: usize> {
     inv_ps: V<L>,
     keep: bool,
     /// wide lanes' stage derivatives and stage state (k1…k4, the stage state), kept between
-    /// steps: zeroing them per step would cost more than the step's memory traffic
+    /// steps (one lane's are fresh locals each step, `grid_step`)
     k: [X<L>; 5],
     /// how many samples the delay line has taken
     n_samples: usize,
@@ -249,7 +250,7 @@ impl<const L: usize> Group<L> {
     /// The loop at t = 0, before grid point 0 (`point`); `keep` records the signals.
     #[inline(always)]
     pub(crate) fn start<const FAST: u8>(&self, runs: [u64; L], keep: bool) -> (Loop<L>, Parts<L>) {
-        // the state x is kept apart: it is the initial state's (out of line) output
+        // the state x is the caller's (`initial_state`)
         let sim = &self.sim;
         let n_delay = if self.fl::<FAST>().delay {
             self.s.delay + 1
