@@ -66,7 +66,7 @@ impl<const L: usize> Group<L> {
     #[inline(always)]
     pub(crate) fn quantise(&self, y: V<L>) -> V<L> {
         let q = self.noise.position_quant;
-        V::select_pos(q, q * (y / q).map(f64::round), y)
+        V::select_pos(q, q * (y / q).round(), y)
     }
 
     /// The measured position: x1 + noise, quantised after the noise.

@@ -4,6 +4,7 @@
 use super::exo::At;
 use super::layout::{ix, CTRL_STATES, NX, SIGNALS, X};
 use super::rhs::Aux;
+use super::variants::Flags;
 use super::{Group, Outcome};
 use crate::common::rng::Rng;
 use crate::config::Method;
@@ -140,14 +141,10 @@ impl<const L: usize> Group<L> {
         let z = [V::splat(0.0); NX];
         let (mut k1, mut k2, mut k3, mut k4, mut tmp) = (z, z, z, z, z);
         let h = dt;
-        // the paper's structure integrates exactly these: a constant list lets the compiler keep
-        // the state in registers
-        const FAST_ACT: [usize; 6] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P];
-        const LAG_ACT: [usize; 7] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P];
+        // a compiled structure integrates a constant list (Flags::COMPILED_ACTIVE)
         let act: &[usize] = match FAST {
             0 => &self.active[..self.n_active],
-            1 | 2 => &FAST_ACT,
-            _ => &LAG_ACT,
+            _ => Flags::COMPILED_ACTIVE[FAST as usize - 1],
         };
         debug_assert_eq!(&self.active[..self.n_active], act);
         let skip_from = (sim.t_skip / dt - 1e-9).ceil().max(0.0) as usize;

@@ -1,6 +1,7 @@
 //! The structures compiled with their flags as constants, and the CPU-feature builds of the
 //! step loop.
 
+use super::layout::ix;
 use super::{Group, Outcome};
 use crate::config::{
     ControllerKind, Cylinder, Disturbance, RefKind, ServoConfig, Structure, SupplyModel,
@@ -108,12 +109,43 @@ impl Flags {
         sat: true,
         ..Flags::FAST
     };
+    /// The built-in `lab-servo` structure (docs/model.md, "Plants labs have"): the paper's law
+    /// sampled with a delay on a quantised position, a two-chamber cylinder with friction, a
+    /// second-order valve behind an input limit, and end stops.
+    const LAB: Flags = Flags {
+        sat: true,
+        sampled: true,
+        two_chamber: true,
+        friction: true,
+        valve2: true,
+        stops: true,
+        quant: true,
+        delay: true,
+        ..Flags::FAST
+    };
+    /// `LAB` with DOB 2 on (the robustness study's "backstepping-dob2").
+    const LAB_DOB2: Flags = Flags {
+        dob2: true,
+        ..Flags::LAB
+    };
     /// The structures with a loop of their own; `FAST` = i + 1 selects `COMPILED[i]`.
-    const COMPILED: [Flags; 4] = [
+    const COMPILED: [Flags; 6] = [
         Flags::FAST,
         Flags::FAST_LIMIT,
         Flags::FAST_LAG,
         Flags::FAST_LAG_LIMIT,
+        Flags::LAB,
+        Flags::LAB_DOB2,
+    ];
+    /// The states `COMPILED[i]` integrates (what `active_set` gives for it), as constants:
+    /// a constant list lets the compiler keep the state in registers.
+    pub(crate) const COMPILED_ACTIVE: [&'static [usize]; 6] = [
+        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P],
+        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P],
+        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P],
+        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P],
+        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::XVD, ix::PB, ix::P],
+        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::XVD, ix::PB, ix::P, ix::R],
     ];
     /// The structure's number for `Group::run_on` (0: branches at run time).
     pub(crate) fn fast(self) -> u8 {
@@ -177,6 +209,8 @@ impl<const L: usize> Group<L> {
             2 => self.run_on::<2>(runs, traj, metrics, cancel),
             3 => self.run_on::<3>(runs, traj, metrics, cancel),
             4 => self.run_on::<4>(runs, traj, metrics, cancel),
+            5 => self.run_on::<5>(runs, traj, metrics, cancel),
+            6 => self.run_on::<6>(runs, traj, metrics, cancel),
             _ => self.run_on::<0>(runs, traj, metrics, cancel),
         }
     }

@@ -70,6 +70,21 @@ impl<const L: usize> V<L> {
     pub fn sqrt(self) -> Self {
         self.map(f64::sqrt)
     }
+    /// e^x lane by lane, vectorisable (see [`math`]).
+    #[inline(always)]
+    pub fn exp(self) -> Self {
+        self.map(math::exp)
+    }
+    /// tanh x lane by lane, vectorisable (see [`math`]).
+    #[inline(always)]
+    pub fn tanh(self) -> Self {
+        self.map(math::tanh)
+    }
+    /// Rounded to integers, ties away from zero (`f64::round`), vectorisable.
+    #[inline(always)]
+    pub fn round(self) -> Self {
+        self.map(math::round)
+    }
     #[inline(always)]
     pub fn abs(self) -> Self {
         self.map(f64::abs)
@@ -200,6 +215,7 @@ impl<const L: usize> Slope<L> {
     }
 }
 
+pub mod math;
 mod pair;
 
 pub use pair::{
