@@ -10,7 +10,15 @@ states x1, x2, x3, z0, z1, p are one ODE state). No valve lag, no u limit, no no
 Every peer returns the final x1 and Σ e² over the steps (e = x1 − yd at the start of each step),
 so the work cannot be optimised away.
 
+A second part times the richer plant of the built-in `lab-servo` scenario (docs/model.md,
+"Plants labs have"): ehpy's lab-servo batch against its paper batch per run-step, and one
+lab-servo run against a numba transcription of the same closed loop (written from
+docs/model.md: the sampled law with one period of delay on a quantised position, the
+two-chamber cylinder behind the four-edge valve, Stribeck friction, the second-order spool,
+end stops, RK4 at dt).
+
     python benches/peers.py --out benches/peers.md [--steps 20000] [--numpy-steps 2000]
+        [--part all|paper|rich]
 """
 
 from __future__ import annotations
@@ -314,6 +322,282 @@ def jax_batch(params_arrays: dict, n_steps: int, dt: float = DT, compiled=None):
     return np.asarray(x1), np.asarray(acc)
 
 
+# --------------------------------------------------------------------------- lab-servo (numba)
+# The built-in `lab-servo` scenario's closed loop, transcribed from docs/model.md ("Plants labs
+# have", "Sampled controllers", the law and observers above it). Numbers: its scenario file.
+
+LAB = {
+    # plant: the paper's load and oil, a 25/16 mm single-rod cylinder, ±50 mm stroke
+    "m": 10.0, "k": 50.0, "b": 1000.0, "beta_e": 1.8e9, "rho": 840.0, "ps": 12e6, "pt": 0.0,
+    "aa": 4.9087e-4, "ab": 2.8981e-4, "va0": 3.4544e-5, "vb0": 2.4491e-5,
+    "cil": 1.65815e-14, "cel": 1.66e-14, "w": 5.2e-3, "cd": 0.6, "kv": 1.33e-5,
+    "valve_wn": 942.5, "valve_zeta": 0.7, "u_max": 10.0,
+    "fc": 60.0, "fs": 90.0, "vs": 5e-3, "v_eps": 1e-4,
+    "x_min": -0.05, "x_max": 0.05, "stop_k": 1e9, "stop_b": 1e5, "stop_delta": 1e-4,
+    # the controller's load-pressure model, fitted to the cylinder (ap = aa, vt = va0 + vb0)
+    "ap": 4.9087e-4, "vt": 5.9035e-5, "ctl": 2.48815e-14,
+    "k1": 350.0, "k2": 1700.0, "k3": 130.0, "l0": 1490.0, "eps": 1e-3,
+    "lev_l": 50.0, "lev_lambda1": 1.5, "lev_lambda0": 1.1,
+    # sensor and DSP: 16 bits over 0.1 m, 10 kHz, one period of delay
+    "q": 1.5259e-6, "control_period": 1e-4, "delay": 1,
+    "ref_amplitude": 0.02, "ref_frequency": 0.5,
+    "d_offset": 200.0, "d_amplitude": 100.0, "d_frequency": 1.0,
+}
+
+_NUMBA_LAB = None
+
+
+def _numba_lab_impl():
+    global _NUMBA_LAB
+    if _NUMBA_LAB is not None:
+        return _NUMBA_LAB
+    import numba
+
+    @numba.njit(inline="always")
+    def sgn(a):
+        return (a > 0.0) * 1.0 - (a < 0.0) * 1.0
+
+    @numba.njit(inline="always")
+    def ssqrt(a):
+        return math.sqrt(a) if a >= 0.0 else -math.sqrt(-a)
+
+    @numba.njit(inline="always")
+    def law(t, y, x3, z0, z1, p, C):
+        """u_k and the observers' derivatives from the samples the law sees."""
+        (m, k, b, ap, ps, k1, k2, k3, l0, g, eps_ps, l0m, c1, c2, mk12, mk1k2, cbap,
+         cbctl, apm, lam1sl, lam0l, om_r, ar0, ar1, ar2, ar3) = C
+        sr = math.sin(om_r * t)
+        cr = math.cos(om_r * t)
+        yd = ar0 * sr
+        yd1 = ar1 * cr
+        yd2 = -ar2 * sr
+        yd3 = -ar3 * cr
+        # Levant, first order, on the measured position
+        e = z0 - y
+        sg = sgn(e)
+        dz0 = -lam1sl * math.sqrt(abs(e)) * sg + z1
+        dz1 = -lam0l * sg
+        v = z1
+        # DOB 1
+        dhat = p - l0m * v
+        dp = l0 * (ap * x3 - k * y - b * v - p + l0m * v)
+        # backstepping
+        ez1 = y - yd
+        ez2 = v - yd1 + k1 * ez1
+        alpha2 = (k * y + b * v + dhat + m * (yd2 - k1 * (v - yd1) - k2 * ez2 - ez1)) / ap
+        ez3 = x3 - alpha2
+        x2dm = (ap * x3 - k * y - b * v - dhat) / m
+        a2d = (c1 * v + c2 * x2dm + m * yd3 + mk12 * yd2 + mk1k2 * yd1) / ap
+        phi = cbap * v + cbctl * x3 + a2d - k3 * ez3 - apm * ez2
+        sgp = 1.0 if phi >= 0.0 else -1.0
+        u = phi / (g * math.sqrt(max(ps - sgp * x3, eps_ps)))
+        return u, dz0, dz1, dp
+
+    @numba.njit(inline="always")
+    def plant(t, x1, x2, pa, pb, xv, xvd, xv_cmd, P):
+        """The two-chamber plant's derivatives with the spool command held."""
+        (m, k, b, beta, ps, pt, aa, ab, va0, vb0, cil, cel, cdw, two_rho, wn2, two_zwn,
+         fc, fs, vs, v_eps, x_min, x_max, ks, bs, delta, om_d, d_off, d_amp) = P
+        d = d_off + d_amp * math.sin(om_d * t)
+        # smoothed Stribeck friction
+        r = x2 / vs
+        ff = b * x2 + (fc + (fs - fc) * math.exp(-r * r)) * math.tanh(x2 / v_eps)
+        # end stops, the damping phased in over delta
+        fst = 0.0
+        if x1 > x_max:
+            dl = x1 - x_max
+            fst = -max(0.0, ks * dl + bs * min(1.0, dl / delta) * x2)
+        elif x1 < x_min:
+            dl = x_min - x1
+            fst = max(0.0, ks * dl - bs * min(1.0, dl / delta) * x2)
+        dx2 = (aa * pa - ab * pb - k * x1 - ff - d + fst) / m
+        # four-edge critical-centre valve
+        if xv >= 0.0:
+            qa = cdw * xv * ssqrt(two_rho * (ps - pa))
+            qb = cdw * xv * ssqrt(two_rho * (pb - pt))
+        else:
+            qa = cdw * xv * ssqrt(two_rho * (pa - pt))
+            qb = cdw * xv * ssqrt(two_rho * (ps - pb))
+        va = va0 + aa * x1
+        vb = vb0 - ab * x1
+        qi = cil * (pa - pb)
+        dpa = beta / va * (qa - aa * x2 - qi - cel * pa)
+        dpb = beta / vb * (-qb + ab * x2 + qi - cel * pb)
+        dxvd = wn2 * (xv_cmd - xv) - two_zwn * xvd
+        return x2, dx2, dpa, dpb, xvd, dxvd
+
+    @numba.njit
+    def run(C, P, S, n_steps, dt):
+        q, ratio, kv, u_max, tc, nc, pa0, pb0, om_r, ar0 = S
+        x1 = x2 = xv = xvd = 0.0
+        pa, pb = pa0, pb0
+        # z0(0) = y(0), z1(0) = 0, d̂(0) = 0
+        z0 = q * math.copysign(math.floor(abs(x1 / q) + 0.5), x1)
+        z1 = p = 0.0
+        y_seen = x3_seen = 0.0
+        xv_cmd = 0.0
+        acc = 0.0
+        h = 0.5 * dt
+        for i in range(n_steps):
+            t = i * dt
+            if i % nc == 0:
+                # sample: quantised position and load pressure; the law sees the previous
+                # sample's (the first stands in for itself)
+                y = q * math.copysign(math.floor(abs(x1 / q) + 0.5), x1)
+                x3 = pa - ratio * pb
+                if i == 0:
+                    y_seen, x3_seen = y, x3
+                u, dz0, dz1, dp = law(t, y_seen, x3_seen, z0, z1, p, C)
+                y_seen, x3_seen = y, x3
+                z0 = z0 + tc * dz0
+                z1 = z1 + tc * dz1
+                p = p + tc * dp
+                xv_cmd = kv * min(max(u, -u_max), u_max)
+            e = x1 - ar0 * math.sin(om_r * t)
+            acc += e * e
+            a1, a2, a3, a4, a5, a6 = plant(t, x1, x2, pa, pb, xv, xvd, xv_cmd, P)
+            b1, b2, b3, b4, b5, b6 = plant(
+                t + h, x1 + h * a1, x2 + h * a2, pa + h * a3, pb + h * a4, xv + h * a5,
+                xvd + h * a6, xv_cmd, P)
+            c1, c2, c3, c4, c5, c6 = plant(
+                t + h, x1 + h * b1, x2 + h * b2, pa + h * b3, pb + h * b4, xv + h * b5,
+                xvd + h * b6, xv_cmd, P)
+            d1, d2, d3, d4, d5, d6 = plant(
+                (i + 1) * dt, x1 + dt * c1, x2 + dt * c2, pa + dt * c3, pb + dt * c4,
+                xv + dt * c5, xvd + dt * c6, xv_cmd, P)
+            x1 = x1 + dt / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            x2 = x2 + dt / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+            pa = pa + dt / 6.0 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+            pb = pb + dt / 6.0 * (a4 + 2.0 * b4 + 2.0 * c4 + d4)
+            xv = xv + dt / 6.0 * (a5 + 2.0 * b5 + 2.0 * c5 + d5)
+            xvd = xvd + dt / 6.0 * (a6 + 2.0 * b6 + 2.0 * c6 + d6)
+        return x1, acc
+
+    _NUMBA_LAB = run
+    return run
+
+
+def numba_lab_single(params: dict, n_steps: int, dt: float = DT):
+    """One lab-servo run in a @numba.njit loop. Returns (x1, Σe²)."""
+    if params["delay"] != 1:
+        raise ValueError("the numba lab-servo peer is written for one period of delay")
+    P = {k: float(v) for k, v in params.items()}
+    m, ap = P["m"], P["ap"]
+    k1, k2 = P["k1"], P["k2"]
+    cb = 4.0 * P["beta_e"] / P["vt"]
+    om_r = 2.0 * math.pi * P["ref_frequency"]
+    A = P["ref_amplitude"]
+    law_c = (
+        m, P["k"], P["b"], ap, P["ps"], k1, k2, P["k3"], P["l0"],
+        cb * P["cd"] * P["w"] * P["kv"] / math.sqrt(P["rho"]), P["eps"] * P["ps"], P["l0"] * m,
+        P["k"] - m * (k1 * k2 + 1.0), P["b"] - m * (k1 + k2), m * (k1 + k2), m * (k1 * k2 + 1.0),
+        cb * ap, cb * P["ctl"], ap / m,
+        P["lev_lambda1"] * math.sqrt(P["lev_l"]), P["lev_lambda0"] * P["lev_l"],
+        om_r, A, A * om_r, A * om_r ** 2, A * om_r ** 3,
+    )
+    wn = P["valve_wn"]
+    plant_c = (
+        m, P["k"], P["b"], P["beta_e"], P["ps"], P["pt"], P["aa"], P["ab"], P["va0"], P["vb0"],
+        P["cil"], P["cel"], P["cd"] * P["w"], 2.0 / P["rho"], wn * wn, 2.0 * P["valve_zeta"] * wn,
+        P["fc"], P["fs"], P["vs"], P["v_eps"], P["x_min"], P["x_max"], P["stop_k"], P["stop_b"],
+        P["stop_delta"], 2.0 * math.pi * P["d_frequency"], P["d_offset"], P["d_amplitude"],
+    )
+    ratio = P["ab"] / P["aa"]
+    pb0 = 0.5 * P["ps"]
+    nc = round(P["control_period"] / dt)
+    sampled = (P["q"], ratio, P["kv"], P["u_max"], P["control_period"], nc, ratio * pb0, pb0,
+               om_r, A)
+    return _numba_lab_impl()(law_c, plant_c, sampled, n_steps, dt)
+
+
+def _lab_scenario(ehpy, n_steps: int):
+    return ehpy.Scenario.builtin("lab-servo").replace(
+        **{"sim.t_end": n_steps * DT, "sim.t_skip": 0.0})
+
+
+def check_lab_agreement(ehpy, n_steps: int = 20000, tol: float = 1e-9) -> float:
+    """ehpy.simulate(lab-servo) and the numba transcription give the same final x1 (to `tol`
+    of the stroke); returns that difference."""
+    sc = _lab_scenario(ehpy, n_steps)
+    if float(sc.get("sim.dt")) != DT:
+        raise SystemExit("lab-servo's dt is not the peers' dt")
+    r = ehpy.simulate(sc)
+    t_last = float(np.asarray(r.t)[-1])
+    x1_e = float(np.asarray(r["x1"])[-1])
+    x1_n = numba_lab_single(LAB, n_steps)[0]
+    stroke = LAB["x_max"] - LAB["x_min"]
+    rel = abs(x1_e - x1_n) / stroke
+    print(f"  lab-servo, {n_steps} steps (t = {t_last}): ehpy.simulate x1 = {x1_e!r}, numba "
+          f"{x1_n!r}; |diff| = {abs(x1_e - x1_n):.2e} m = {rel:.2e} of the stroke")
+    if not abs(t_last - n_steps * DT) < 1e-12 or not rel <= tol:
+        raise SystemExit(f"the numba lab-servo peer disagrees with ehpy: {rel:.3e} > {tol}")
+    return rel
+
+
+def bench_rich(ehpy, sizes=(64, 256), n_steps=20000, threads=(1, 2)):
+    """(a) ehpy's lab-servo batch against its paper batch; (b) one lab-servo run, ehpy against
+    numba. Returns (batch rows, single rows)."""
+    paper = ehpy.Scenario.builtin("paper").replace(
+        **{"sim.t_end": n_steps * DT, "sim.t_skip": 0.0})
+    lab = _lab_scenario(ehpy, n_steps)
+    batch = []  # (N, threads, paper ns, lab ns)
+    for n in sizes:
+        over = {"plant.m": np.full(n, 10.0)}
+        for th in threads:
+            ns = {}
+            for name, sc in (("paper", paper), ("lab", lab)):
+                ehpy.simulate_batch(sc.replace(**{"sim.t_end": 100 * DT}), over,
+                                    keep="metrics", threads=th)
+                el = _time(partial(ehpy.simulate_batch, sc, over, keep="metrics", threads=th))
+                ns[name] = el / (n * n_steps) * 1e9
+            batch.append((n, th, ns["paper"], ns["lab"]))
+            print(batch[-1])
+    one = {"plant.m": np.full(1, 10.0)}
+    single = []  # (peer, ns per step)
+    el = _time(partial(ehpy.simulate_batch, lab, one, keep="metrics", threads=1))
+    single.append(("ehpy (simulate_batch, N = 1, 1 thread)", el / n_steps * 1e9))
+    numba_lab_single(LAB, 10)
+    el = _time(partial(numba_lab_single, LAB, n_steps))
+    single.append(("numba (@njit loop, one run)", el / n_steps * 1e9))
+    for row in single:
+        print(row)
+    return batch, single
+
+
+RICH_HEADING = "## The rich plant"
+
+
+def rich_markdown(batch, single, rel, n_steps) -> str:
+    lines = [
+        (f"{RICH_HEADING}: `lab-servo` (two-chamber cylinder, Stribeck friction, 150 Hz "
+         "valve, end stops, 16-bit sensor, 10 kHz law with one period of delay)"),
+        "",
+        (f"RK4, dt = {DT}, {n_steps} steps, keep = \"metrics\"; both scenarios as built in "
+         "(`sim.t_skip` = 0)."),
+        "",
+        "### (a) a batch: lab-servo against the paper plant, per run-step",
+        "",
+        "| N | threads | paper ns / run-step | lab-servo ns / run-step | lab / paper |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for n, th, p, q in batch:
+        lines.append(f"| {n} | {th} | {p:.1f} | {q:.1f} | {q / p:.2f} |")
+    ref = single[0][1]
+    lines += [
+        "",
+        "### (b) one run: ehpy against numba running the same loop",
+        "",
+        (f"Agreement: final x1 of `ehpy.simulate` and the numba loop differ by {rel:.1e} of the "
+         "stroke."),
+        "",
+        "| peer | ns / step | ratio vs ehpy |",
+        "|---|---:|---:|",
+    ]
+    for name, ns in single:
+        lines.append(f"| {name} | {ns:.1f} | {ns / ref:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 # --------------------------------------------------------------------------- checks and timing
 
 
@@ -384,8 +668,10 @@ def bench(sizes=(1, 64, 1024), n_steps=20000, numpy_steps=2000, ehpy_threads=(1,
     sc = None
     if ehpy is not None:
         try:
-            sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": n_steps * DT})
-            ehpy.simulate_batch(sc.replace(**{"sim.t_end": 100 * DT}),
+            # short runs: the metrics window must start before t_end
+            sc = ehpy.Scenario.builtin("paper").replace(
+                **{"sim.t_end": n_steps * DT, "sim.t_skip": 0.0})
+            ehpy.simulate_batch(sc.replace(**{"sim.t_end": 100 * DT, "sim.t_skip": 0.0}),
                                 {"plant.m": np.full(2, 10.0)}, keep="metrics", threads=1)
             r = ehpy.simulate(sc)
             x1_e = float(np.asarray(r["x1"])[-1])
@@ -437,29 +723,52 @@ def to_markdown(rows) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", help="write the table as Markdown here")
+    ap.add_argument("--out", help="write the tables as Markdown here")
     ap.add_argument("--steps", type=int, default=20000, help="RK4 steps for numba/jax/ehpy")
     ap.add_argument("--numpy-steps", type=int, default=2000, help="RK4 steps for numpy")
     ap.add_argument("--sizes", default="1,64,1024", help="comma-separated batch sizes N")
+    ap.add_argument("--rich-sizes", default="64,256", help="batch sizes N of the rich part")
+    ap.add_argument("--part", choices=("all", "paper", "rich"), default="all",
+                    help="which tables to time (the other part of --out is kept)")
     args = ap.parse_args(argv)
     import platform
 
-    print("checking that the peers agree (final x1, 5000 steps, 3 runs) ...")
-    check_agreement()
-    rows = bench(tuple(int(s) for s in args.sizes.split(",")), args.steps, args.numpy_steps)
-    md = to_markdown(rows)
-    head = (
-        "# Peers vs ehpy: `paper` closed loop (backstepping-dob + Levant + DOB), RK4, "
-        f"dt = {DT}\n\n"
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs; "
-        f"Python {platform.python_version()}; one process, one thread per peer "
-        "(XLA single-threaded); compile time excluded.\n\n"
-    )
-    print()
-    print(md)
+    old = ""
+    if args.out and os.path.exists(args.out):
+        with open(args.out) as fh:
+            old = fh.read()
+    cut = old.find(RICH_HEADING)
+    old_paper, old_rich = (old, "") if cut < 0 else (old[:cut], old[cut:])
+    paper_md = old_paper
+    if args.part in ("all", "paper"):
+        print("checking that the peers agree (final x1, 5000 steps, 3 runs) ...")
+        check_agreement()
+        rows = bench(tuple(int(s) for s in args.sizes.split(",")), args.steps, args.numpy_steps)
+        md = to_markdown(rows)
+        print()
+        print(md)
+        paper_md = (
+            "# Peers vs ehpy: `paper` closed loop (backstepping-dob + Levant + DOB), RK4, "
+            f"dt = {DT}\n\n"
+            f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} logical "
+            f"CPUs; Python {platform.python_version()}; one process, one thread per peer "
+            "(XLA single-threaded); compile time excluded.\n\n" + md + "\n"
+        )
+    rich_md = old_rich
+    if args.part in ("all", "rich"):
+        ehpy = _try_ehpy()
+        if ehpy is None:
+            raise SystemExit("the rich part needs ehpy")
+        print("checking the numba lab-servo loop against ehpy.simulate ...")
+        rel = check_lab_agreement(ehpy, args.steps)
+        batch, single = bench_rich(
+            ehpy, tuple(int(s) for s in args.rich_sizes.split(",")), args.steps)
+        rich_md = rich_markdown(batch, single, rel, args.steps)
+        print()
+        print(rich_md)
     if args.out:
         with open(args.out, "w") as fh:
-            fh.write(head + md)
+            fh.write(paper_md.rstrip("\n") + "\n\n" + rich_md if rich_md else paper_md)
         print(f"wrote {args.out}")
 
 

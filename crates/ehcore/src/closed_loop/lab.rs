@@ -118,6 +118,24 @@ impl<const L: usize> Group<L> {
         }
     }
 
+    /// Each lane's two-chamber check at a grid point, for all lanes at once (no branches):
+    /// 2 where a chamber has emptied (VA or VB ≤ 0), else 1 where pA or pB is outside
+    /// [pT − 0.05·Ps, 1.05·Ps] at supply `ps`, else 0.
+    #[inline(always)]
+    pub(crate) fn chamber_status(&self, x: &X<L>, ps: V<L>) -> V<L> {
+        let (va, vb) = self.volumes(x[ix::X1]);
+        let (lo, hi) = (self.plant.pt - 0.05 * ps, 1.05 * ps);
+        let (pa, pb) = (x[ix::X3], x[ix::PB]);
+        let mut st = V::splat(0.0);
+        for l in 0..L {
+            let emptied = (va.0[l] <= 0.0) | (vb.0[l] <= 0.0);
+            let (lo, hi) = (lo.0[l], hi.0[l]);
+            let out = (pa.0[l] < lo) | (pa.0[l] > hi) | (pb.0[l] < lo) | (pb.0[l] > hi);
+            st.0[l] = f64::from(u8::from(out)).max(2.0 * f64::from(u8::from(emptied)));
+        }
+        st
+    }
+
     /// The two-chamber cylinder's (ẋ2, ṗA, ṗB) with the spool at `xv`, supply `ps`, load
     /// force `d`, flow disturbance `qd` and the extra forces `fx`.
     #[inline(always)]

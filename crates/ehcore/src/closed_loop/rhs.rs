@@ -191,6 +191,11 @@ impl<const L: usize> Group<L> {
         };
         let xv_state = x[ix::XV];
         let ctl = match held {
+            // between grid points only the held u is used: the rest of a wide Ctl is not copied
+            Some(c) if !AUX => Ctl {
+                u: c.u,
+                ..Ctl::default()
+            },
             Some(c) => *c,
             None => {
                 // the measured supply uses the spool state (with no lag the algebraic p1 would

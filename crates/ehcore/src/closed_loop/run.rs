@@ -262,11 +262,7 @@ impl<const L: usize> Group<L> {
             let x3 = self.seen_pressure::<FAST>(&x);
             let lab = if f.two_chamber {
                 probe = probe + x[ix::PB] * z0;
-                Some((
-                    self.volumes(x[ix::X1]),
-                    self.plant.pt - 0.05 * aux.ps,
-                    1.05 * aux.ps,
-                ))
+                Some(self.chamber_status(&x, aux.ps))
             } else {
                 None
             };
@@ -282,8 +278,8 @@ impl<const L: usize> Group<L> {
                     };
                     continue;
                 }
-                if let Some(((va, vb), lo, hi)) = lab {
-                    if va.0[l] <= 0.0 || vb.0[l] <= 0.0 {
+                if let Some(st) = lab {
+                    if st.0[l] >= 2.0 {
                         // a chamber emptied: the model has no meaning past here
                         alive[l] = false;
                         out[l] = Outcome {
@@ -292,10 +288,7 @@ impl<const L: usize> Group<L> {
                         };
                         continue;
                     }
-                    let (pa, pb) = (x[ix::X3].0[l], x[ix::PB].0[l]);
-                    let (lo, hi) = (lo.0[l], hi.0[l]);
-                    let out_of = pa < lo || pa > hi || pb < lo || pb > hi;
-                    if out_of && out[l].status == Status::Ok.code() {
+                    if st.0[l] > 0.0 && out[l].status == Status::Ok.code() {
                         out[l].status = Status::PressureRange.code();
                     }
                 } else if x3.0[l].abs() > aux.ps.0[l].abs() && out[l].status == Status::Ok.code() {
