@@ -250,3 +250,73 @@ impl<const L: usize> Group<L> {
         "avx512f,fma"
     );
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::closed_loop::layout::SIGNALS;
+    use crate::metrics::METRICS;
+
+    /// The built-in `lab-servo` scenario's keys (its file in the Python package) on `paper`.
+    fn lab_servo(l3: f64, m: f64, fs: f64) -> ServoConfig {
+        let mut cfg = ServoConfig::paper();
+        cfg.set_str("plant.cylinder", "two-chamber").unwrap();
+        for (k, v) in [
+            ("sim.t_end", 0.03),
+            ("sim.t_skip", 0.0),
+            ("sim.control_period", 1e-4),
+            ("sim.delay", 1.0),
+            ("plant.m", m),
+            ("plant.ap", 4.9087e-4),
+            ("plant.aa", 4.9087e-4),
+            ("plant.ab", 2.8981e-4),
+            ("plant.va0", 3.4544e-5),
+            ("plant.vb0", 2.4491e-5),
+            ("plant.vt", 5.9035e-5),
+            ("plant.valve_wn", 942.5),
+            ("plant.u_max", 10.0),
+            ("plant.fc", 60.0),
+            ("plant.fs", fs),
+            ("plant.vs", 5e-3),
+            ("plant.x_min", -0.05),
+            ("plant.x_max", 0.05),
+            ("plant.stop_k", 1e9),
+            ("plant.stop_b", 1e5),
+            ("controller.model.ap", 4.9087e-4),
+            ("controller.model.vt", 5.9035e-5),
+            ("controller.l3", l3),
+            ("noise.position_quant", 1.5259e-6),
+        ] {
+            cfg.set(k, v).unwrap();
+        }
+        cfg
+    }
+
+    /// The compiled lab loops run exactly what the general loop runs, lane for lane.
+    fn compiled_equals_general<const L: usize>(l3: f64, fast: u8) {
+        let cfgs: [ServoConfig; L] =
+            core::array::from_fn(|i| lab_servo(l3, 8.0 + 2.0 * i as f64, 90.0 - 5.0 * i as f64));
+        let g = Group::<L>::new(core::array::from_fn(|i| &cfgs[i]));
+        assert_eq!(g.flags.fast(), fast);
+        let n = L * SIGNALS.len() * cfgs[0].sim.n_saved();
+        let cancel = AtomicBool::new(false);
+        let runs = [0u64; L];
+        let (mut t0, mut m0) = (vec![0.0; n], vec![0.0; L * METRICS.len()]);
+        let (mut t1, mut m1) = (t0.clone(), m0.clone());
+        let o0 = g.run_on::<0>(runs, &mut t0, &mut m0, &cancel);
+        let o1 = g.run(runs, &mut t1, &mut m1, &cancel);
+        assert_eq!(o0, o1);
+        assert!(o0.iter().all(|o| o.status == 0), "{o0:?}");
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&t0), bits(&t1));
+        assert_eq!(bits(&m0), bits(&m1));
+    }
+
+    #[test]
+    fn lab_servo_loops_equal_the_general_loop() {
+        compiled_equals_general::<1>(0.0, 5);
+        compiled_equals_general::<4>(0.0, 5);
+        compiled_equals_general::<1>(300.0, 6);
+        compiled_equals_general::<4>(300.0, 6);
+    }
+}

@@ -34,11 +34,15 @@ const INV_FACT: [f64; 12] = [
     0.5,
 ];
 
-/// `if c { a } else { b }` as bit masks (a select, never a branch).
+/// `if c { a } else { b }`: in a lane loop a select (one blend, or a max/min when it clips),
+/// never a branch.
 #[inline(always)]
 fn pick(c: bool, a: f64, b: f64) -> f64 {
-    let m = (c as u64).wrapping_neg();
-    f64::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+    if c {
+        a
+    } else {
+        b
+    }
 }
 
 /// |a| with the sign of s.
