@@ -139,14 +139,17 @@ impl Flags {
     ];
     /// The states `COMPILED[i]` integrates (what `active_set` gives for it), as constants:
     /// a constant list lets the compiler keep the state in registers.
-    pub(crate) const COMPILED_ACTIVE: [&'static [usize]; 6] = [
-        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P],
-        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P],
-        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P],
-        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P],
-        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::XVD, ix::PB, ix::P],
-        &[ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::XVD, ix::PB, ix::P, ix::R],
-    ];
+    pub(crate) const COMPILED_ACTIVE: [&'static [usize]; 6] = {
+        use ix::{P, PB, R, X1, X2, X3, XV, XVD, Z0, Z1};
+        [
+            &[X1, X2, X3, Z0, Z1, P],
+            &[X1, X2, X3, Z0, Z1, P],
+            &[X1, X2, X3, Z0, Z1, XV, P],
+            &[X1, X2, X3, Z0, Z1, XV, P],
+            &[X1, X2, X3, Z0, Z1, XV, XVD, PB, P],
+            &[X1, X2, X3, Z0, Z1, XV, XVD, PB, P, R],
+        ]
+    };
     /// The structure's number for `Group::run_on` (0: branches at run time).
     pub(crate) fn fast(self) -> u8 {
         Flags::COMPILED

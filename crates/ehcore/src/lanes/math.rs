@@ -6,8 +6,8 @@
 //! exp: x = n·ln2 + r with |r| ≤ ln2/2 (Cody–Waite, ln2 in two parts), e^r − 1 by its Taylor
 //! series to r¹³ (truncation below 1e-17 relative), e^x = (1 + (e^r − 1))·2^n with 2^n applied
 //! as two normal factors so subnormal results round once. tanh(x) = sgn x·m/(m + 2) with
-//! m = e^(2|x|) − 1, which has no cancellation near 0 (|x| is clipped at 20, past which tanh
-//! is 1 in double).
+//! m = e^(2|x|) − 1, which has no cancellation near 0 (|x| is clipped at [`TANH_ONE`], past
+//! which tanh is 1 in double).
 
 /// 1.5·2^52: (x + MAGIC) − MAGIC is x rounded to the nearest integer (ties to even), |x| < 2^51
 const MAGIC: f64 = 6_755_399_441_055_744.0;
@@ -99,11 +99,15 @@ fn expm1_small(y: f64) -> f64 {
     s.mul_add(expm1_reduced(r), s - 1.0)
 }
 
+/// From here on tanh is ±1 in double (1 − tanh 19.1 is below half an ulp of 1); `tanh`
+/// clips its argument there.
+pub const TANH_ONE: f64 = 20.0;
+
 /// tanh x (±0 for ±0, ±1 for ±inf, NaN for NaN).
 #[inline(always)]
 pub fn tanh(x: f64) -> f64 {
     let a = x.abs();
-    let a = pick(a > 20.0, 20.0, a);
+    let a = pick(a > TANH_ONE, TANH_ONE, a);
     let m = expm1_small(a + a);
     with_sign(m / (m + 2.0), x)
 }
@@ -142,7 +146,8 @@ mod tests {
     /// Inputs spread over every binade of both signs (subnormals, ±0, ±inf, NaN included),
     /// plus a dense sweep of the range that matters.
     fn inputs(dense_lo: f64, dense_hi: f64) -> Vec<f64> {
-        let mut v = vec![0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY, f64::NAN, f64::MIN_POSITIVE];
+        let specials = [0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY, f64::NAN];
+        let mut v = specials.to_vec();
         let mut s = 0x9E37_79B9_7F4A_7C15u64;
         for _ in 0..400_000 {
             // xorshift over the bit patterns: every exponent equally likely
@@ -194,6 +199,17 @@ mod tests {
         eprintln!("tanh: worst {worst} ulp from libm");
         assert_eq!(tanh(0.0).to_bits(), 0.0f64.to_bits());
         assert_eq!(tanh(-0.0).to_bits(), (-0.0f64).to_bits());
+        // the lanes' shortcut past TANH_ONE gives the series' bits
+        for x in [TANH_ONE, 20.5, 1e3, f64::MAX, f64::INFINITY] {
+            assert_eq!(tanh(x).to_bits(), 1.0f64.to_bits());
+            assert_eq!(tanh(-x).to_bits(), (-1.0f64).to_bits());
+        }
+        let v = crate::lanes::V([21.0, -30.0, 1e300, -20.0]);
+        assert_eq!(v.tanh().0, [1.0, -1.0, 1.0, -1.0]);
+        let w = crate::lanes::V([21.0, -0.5, 1e300, f64::NAN]);
+        let t = w.tanh();
+        assert_eq!(t.0[1], tanh(-0.5));
+        assert!(t.0[3].is_nan());
         assert_eq!(tanh(f64::INFINITY), 1.0);
         assert_eq!(tanh(f64::NEG_INFINITY), -1.0);
         assert_eq!(tanh(f64::from_bits(1)), f64::from_bits(1));
@@ -208,7 +224,8 @@ mod tests {
             let h = k as f64 + 0.5;
             xs.extend([h, h.next_up(), h.next_down()]);
         }
-        xs.extend([0.49999999999999994, -0.49999999999999994, TWO52 - 0.5, TWO52 + 1.0]);
+        let below_half = 0.5f64.next_down();
+        xs.extend([below_half, -below_half, TWO52 - 0.5, TWO52 + 1.0]);
         for x in xs {
             let (a, b) = (round(x), x.round());
             assert!(

@@ -75,10 +75,21 @@ impl<const L: usize> V<L> {
     pub fn exp(self) -> Self {
         self.map(math::exp)
     }
-    /// tanh x lane by lane, vectorisable (see [`math`]).
+    /// tanh x lane by lane, vectorisable (see [`math`]). Where every lane is at least
+    /// [`math::TANH_ONE`] from 0 the result is ±1 and the series is skipped: the same bits
+    /// either way (the friction's tanh(v/v_eps) sits there whenever the piston moves).
     #[inline(always)]
     pub fn tanh(self) -> Self {
-        self.map(math::tanh)
+        // one test for all lanes (a reduction, no early exit)
+        let saturated = self
+            .0
+            .iter()
+            .fold(true, |all, x| all & (x.abs() >= math::TANH_ONE));
+        if saturated {
+            self.map(|x| f64::from_bits(1.0f64.to_bits() | (x.to_bits() & SIGN)))
+        } else {
+            self.map(math::tanh)
+        }
     }
     /// Rounded to integers, ties away from zero (`f64::round`), vectorisable.
     #[inline(always)]
