@@ -4,7 +4,7 @@
 //! input range (tests below).
 //!
 //! exp: x = n·ln2 + r with |r| ≤ ln2/2 (Cody–Waite, ln2 in two parts), e^r − 1 by its Taylor
-//! series to r¹³ (truncation below 1e-17 relative), e^x = (1 + (e^r − 1))·2^n with 2^n applied
+//! series to r¹³ (truncation below 1e-17 relative, evaluated by Estrin's scheme), e^x = (1 + (e^r − 1))·2^n with 2^n applied
 //! as two normal factors so subnormal results round once. tanh(x) = sgn x·m/(m + 2) with
 //! m = e^(2|x|) − 1, which has no cancellation near 0 (|x| is clipped at [`TANH_ONE`], past
 //! which tanh is 1 in double).
@@ -18,20 +18,20 @@ const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
 const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
 const SIGN: u64 = 1 << 63;
 
-/// 1/k! for k = 13 down to 2.
-const INV_FACT: [f64; 12] = [
-    1.0 / 6_227_020_800.0,
-    1.0 / 479_001_600.0,
-    1.0 / 39_916_800.0,
-    1.0 / 3_628_800.0,
-    1.0 / 362_880.0,
-    1.0 / 40_320.0,
-    1.0 / 5_040.0,
-    1.0 / 720.0,
-    1.0 / 120.0,
-    1.0 / 24.0,
-    1.0 / 6.0,
+/// 1/k! for k = 2 to 13: e^r − 1 = r + r²·Σ C[i]·r^i.
+const C: [f64; 12] = [
     0.5,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5_040.0,
+    1.0 / 40_320.0,
+    1.0 / 362_880.0,
+    1.0 / 3_628_800.0,
+    1.0 / 39_916_800.0,
+    1.0 / 479_001_600.0,
+    1.0 / 6_227_020_800.0,
 ];
 
 /// `if c { a } else { b }`: in a lane loop a select (one blend, or a max/min when it clips),
@@ -71,14 +71,19 @@ fn reduce(x: f64) -> (f64, f64) {
     (n, (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, x)))
 }
 
-/// e^r − 1 for |r| ≤ ln2/2, as r + r²·q(r).
+/// e^r − 1 for |r| ≤ ln2/2, as r + r²·q(r) with q by Estrin's scheme: five fused steps deep
+/// instead of Horner's twelve (one run waits on this chain in every RK stage).
 #[inline(always)]
 fn expm1_reduced(r: f64) -> f64 {
-    let mut q = INV_FACT[0];
-    for c in &INV_FACT[1..] {
-        q = q.mul_add(r, *c);
-    }
-    q.mul_add(r * r, r)
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let p = |i: usize| C[i + 1].mul_add(r, C[i]);
+    let q0 = p(2).mul_add(r2, p(0));
+    let q1 = p(6).mul_add(r2, p(4));
+    let q2 = p(10).mul_add(r2, p(8));
+    let q = q2.mul_add(r8, q1.mul_add(r4, q0));
+    q.mul_add(r2, r)
 }
 
 /// e^x (NaN for NaN, 0 below −745.2, inf above 709.8).
