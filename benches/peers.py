@@ -534,9 +534,10 @@ def check_lab_agreement(ehpy, n_steps: int = 20000, tol: float = 1e-9) -> float:
     return rel
 
 
-def bench_rich(ehpy, sizes=(64, 256), n_steps=20000, threads=(1, 2)):
+def bench_rich(ehpy, sizes=(64, 256), n_steps=20000, threads=(1, 2), repeats=3):
     """(a) ehpy's lab-servo batch against its paper batch; (b) one lab-servo run, ehpy against
-    numba. Returns (batch rows, single rows)."""
+    numba. Each pair is timed `repeats` times interleaved and the best kept, so a burst of load
+    on a shared machine falls on both. Returns (batch rows, single rows)."""
     paper = ehpy.Scenario.builtin("paper").replace(
         **{"sim.t_end": n_steps * DT, "sim.t_skip": 0.0})
     lab = _lab_scenario(ehpy, n_steps)
@@ -544,21 +545,27 @@ def bench_rich(ehpy, sizes=(64, 256), n_steps=20000, threads=(1, 2)):
     for n in sizes:
         over = {"plant.m": np.full(n, 10.0)}
         for th in threads:
-            ns = {}
-            for name, sc in (("paper", paper), ("lab", lab)):
-                ehpy.simulate_batch(sc.replace(**{"sim.t_end": 100 * DT}), over,
-                                    keep="metrics", threads=th)
-                el = _time(partial(ehpy.simulate_batch, sc, over, keep="metrics", threads=th))
-                ns[name] = el / (n * n_steps) * 1e9
+            ns = {"paper": math.inf, "lab": math.inf}
+            for _ in range(repeats):
+                for name, sc in (("paper", paper), ("lab", lab)):
+                    ehpy.simulate_batch(sc.replace(**{"sim.t_end": 100 * DT}), over,
+                                        keep="metrics", threads=th)
+                    el = _time(partial(ehpy.simulate_batch, sc, over, keep="metrics",
+                                       threads=th))
+                    ns[name] = min(ns[name], el / (n * n_steps) * 1e9)
             batch.append((n, th, ns["paper"], ns["lab"]))
             print(batch[-1])
     one = {"plant.m": np.full(1, 10.0)}
-    single = []  # (peer, ns per step)
-    el = _time(partial(ehpy.simulate_batch, lab, one, keep="metrics", threads=1))
-    single.append(("ehpy (simulate_batch, N = 1, 1 thread)", el / n_steps * 1e9))
     numba_lab_single(LAB, 10)
-    el = _time(partial(numba_lab_single, LAB, n_steps))
-    single.append(("numba (@njit loop, one run)", el / n_steps * 1e9))
+    best = {"ehpy": math.inf, "numba": math.inf}
+    for _ in range(repeats):
+        el = _time(partial(ehpy.simulate_batch, lab, one, keep="metrics", threads=1))
+        best["ehpy"] = min(best["ehpy"], el)
+        best["numba"] = min(best["numba"], _time(partial(numba_lab_single, LAB, n_steps)))
+    single = [  # (peer, ns per step)
+        ("ehpy (simulate_batch, N = 1, 1 thread)", best["ehpy"] / n_steps * 1e9),
+        ("numba (@njit loop, one run)", best["numba"] / n_steps * 1e9),
+    ]
     for row in single:
         print(row)
     return batch, single
@@ -573,7 +580,8 @@ def rich_markdown(batch, single, rel, n_steps) -> str:
          "valve, end stops, 16-bit sensor, 10 kHz law with one period of delay)"),
         "",
         (f"RK4, dt = {DT}, {n_steps} steps, keep = \"metrics\"; both scenarios as built in "
-         "(`sim.t_skip` = 0)."),
+         "(`sim.t_skip` = 0). Each pair timed three times interleaved, best kept; two threads "
+         "share the machine's two cores with whatever else runs."),
         "",
         "### (a) a batch: lab-servo against the paper plant, per run-step",
         "",
