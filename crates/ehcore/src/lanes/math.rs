@@ -14,8 +14,8 @@ const MAGIC: f64 = 6_755_399_441_055_744.0;
 /// 2^52: every double at least this large is an integer
 const TWO52: f64 = 4_503_599_627_370_496.0;
 /// ln 2 split so that n·LN2_HI is exact for |n| < 2^11 (fdlibm's constants)
-const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
-const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
 const SIGN: u64 = 1 << 63;
 
 /// 1/k! for k = 2 to 13: e^r − 1 = r + r²·Σ C[i]·r^i.
