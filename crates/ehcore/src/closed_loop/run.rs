@@ -4,6 +4,7 @@
 use super::exo::{At, Exo, Sig};
 use super::layout::{ix, CTRL_STATES, NX, SIGNALS, X};
 use super::rhs::Aux;
+use super::variants::Flags;
 use super::{Group, Outcome};
 use crate::common::rng::Rng;
 use crate::config::Method;
@@ -232,16 +233,13 @@ pub(crate) struct Parts<const L: usize> {
 }
 
 impl<const L: usize> Group<L> {
-    /// The states the structure integrates; the paper's structures as constant lists, so the
-    /// compiler keeps the state in registers.
+    /// The states the structure integrates; a compiled structure's as a constant list
+    /// (`Flags::COMPILED_ACTIVE`), so the compiler keeps the state in registers.
     #[inline(always)]
     fn act<const FAST: u8>(&self) -> &[usize] {
-        const FAST_ACT: [usize; 6] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::P];
-        const LAG_ACT: [usize; 7] = [ix::X1, ix::X2, ix::X3, ix::Z0, ix::Z1, ix::XV, ix::P];
         let act: &[usize] = match FAST {
             0 => &self.active[..self.n_active],
-            1 | 2 => &FAST_ACT,
-            _ => &LAG_ACT,
+            _ => Flags::COMPILED_ACTIVE[FAST as usize - 1],
         };
         debug_assert_eq!(&self.active[..self.n_active], act);
         act
@@ -465,11 +463,7 @@ impl<const L: usize> Group<L> {
         let x3 = self.seen_pressure::<FAST>(x);
         let lab = if f.two_chamber {
             probe = probe + x[ix::PB] * z0;
-            Some((
-                self.volumes(x[ix::X1]),
-                self.plant.pt - 0.05 * aux.ps,
-                1.05 * aux.ps,
-            ))
+            Some(self.chamber_status(x, aux.ps))
         } else {
             None
         };
@@ -485,8 +479,8 @@ impl<const L: usize> Group<L> {
                 };
                 continue;
             }
-            if let Some(((va, vb), lo, hi)) = lab {
-                if va.0[l] <= 0.0 || vb.0[l] <= 0.0 {
+            if let Some(st) = lab {
+                if st.0[l] >= 2.0 {
                     // a chamber emptied: the model has no meaning past here
                     alive[l] = false;
                     out[l] = Outcome {
@@ -495,10 +489,7 @@ impl<const L: usize> Group<L> {
                     };
                     continue;
                 }
-                let (pa, pb) = (x[ix::X3].0[l], x[ix::PB].0[l]);
-                let (lo, hi) = (lo.0[l], hi.0[l]);
-                let out_of = pa < lo || pa > hi || pb < lo || pb > hi;
-                if out_of && out[l].status == Status::Ok.code() {
+                if st.0[l] > 0.0 && out[l].status == Status::Ok.code() {
                     out[l].status = Status::PressureRange.code();
                 }
             } else if x3.0[l].abs() > aux.ps.0[l].abs() && out[l].status == Status::Ok.code() {
