@@ -219,7 +219,17 @@ impl<const L: usize> External<L> {
             }
             let (lp, pt, x) = (&mut self.lp, &mut self.pt, &mut self.x);
             let held = &self.held;
-            if g.grid_step::<0>(lp, pt, x, &self.p, held, true, self.i, &mut self.traj) {
+            if g.grid_step::<0>(
+                lp,
+                pt,
+                x,
+                g.act::<0>(),
+                &self.p,
+                held,
+                true,
+                self.i,
+                &mut self.traj,
+            ) {
                 self.done = true;
                 return true;
             }

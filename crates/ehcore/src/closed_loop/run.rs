@@ -124,6 +124,7 @@ impl<const L: usize> Group<L> {
         let mut x = self.initial_state();
         let mut ctl_count = 0usize;
         let mut held = Ctl::<L>::default();
+        let act = self.act::<FAST>();
         for i in 0..=n {
             if i & CANCEL_POLL_MASK == 0 && cancel.load(Ordering::Relaxed) {
                 let t = i as f64 * sim.dt;
@@ -161,7 +162,7 @@ impl<const L: usize> Group<L> {
                     ctl_count - 1
                 };
             }
-            if self.grid_step::<FAST>(&mut lp, &mut pt, &mut x, &p, &held, nc > 0, i, traj) {
+            if self.grid_step::<FAST>(&mut lp, &mut pt, &mut x, act, &p, &held, nc > 0, i, traj) {
                 break;
             }
         }
@@ -236,7 +237,7 @@ impl<const L: usize> Group<L> {
     /// The states the structure integrates; a compiled structure's as a constant list
     /// (`Flags::COMPILED_ACTIVE`), so the compiler keeps the state in registers.
     #[inline(always)]
-    fn act<const FAST: u8>(&self) -> &[usize] {
+    pub(crate) fn act<const FAST: u8>(&self) -> &[usize] {
         let act: &[usize] = match FAST {
             0 => &self.active[..self.n_active],
             _ => Flags::COMPILED_ACTIVE[FAST as usize - 1],
@@ -417,6 +418,7 @@ impl<const L: usize> Group<L> {
         lp: &mut Loop<L>,
         pt: &mut Parts<L>,
         x: &mut X<L>,
+        act: &[usize],
         p: &Point<L>,
         held: &Ctl<L>,
         sampled: bool,
@@ -427,7 +429,6 @@ impl<const L: usize> Group<L> {
         let sim = &self.sim;
         let dt = sim.dt;
         let t = i as f64 * dt;
-        let act = self.act::<FAST>();
         let Loop {
             alive,
             out,
