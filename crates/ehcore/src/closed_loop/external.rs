@@ -49,6 +49,8 @@ pub struct External<const L: usize> {
     g: Group<L>,
     lp: Loop<L>,
     pt: Parts<L>,
+    /// the stage derivatives and stage state (`Group::grid_step`)
+    k: [X<L>; 5],
     x: X<L>,
     /// the grid point's noise and signals, and the law's u held over the period
     p: Point<L>,
@@ -83,6 +85,7 @@ impl<const L: usize> External<L> {
             g,
             lp,
             pt,
+            k: [[V::splat(0.0); NX]; 5],
             x,
             p,
             held: Ctl::default(),
@@ -218,12 +221,14 @@ impl<const L: usize> External<L> {
                 self.p = g.point::<0>(&mut self.lp, &mut self.pt, &self.x, self.i);
             }
             let (lp, pt, x) = (&mut self.lp, &mut self.pt, &mut self.x);
+            let [k1, k2, k3, k4, tmp] = &mut self.k;
             let held = &self.held;
             if g.grid_step::<0>(
                 lp,
                 pt,
                 x,
                 g.act::<0>(),
+                [k1, k2, k3, k4, tmp],
                 &self.p,
                 held,
                 true,

@@ -125,6 +125,10 @@ impl<const L: usize> Group<L> {
         let mut ctl_count = 0usize;
         let mut held = Ctl::<L>::default();
         let act = self.act::<FAST>();
+        // wide lanes' stage derivatives and stage state: separate locals, which the compiler
+        // can split into registers (in a struct they stay in memory)
+        let z = [V::splat(0.0); NX];
+        let (mut k1, mut k2, mut k3, mut k4, mut tmp) = (z, z, z, z, z);
         for i in 0..=n {
             if i & CANCEL_POLL_MASK == 0 && cancel.load(Ordering::Relaxed) {
                 let t = i as f64 * sim.dt;
@@ -162,7 +166,18 @@ impl<const L: usize> Group<L> {
                     ctl_count - 1
                 };
             }
-            if self.grid_step::<FAST>(&mut lp, &mut pt, &mut x, act, &p, &held, nc > 0, i, traj) {
+            if self.grid_step::<FAST>(
+                &mut lp,
+                &mut pt,
+                &mut x,
+                act,
+                [&mut k1, &mut k2, &mut k3, &mut k4, &mut tmp],
+                &p,
+                &held,
+                nc > 0,
+                i,
+                traj,
+            ) {
                 break;
             }
         }
@@ -216,9 +231,6 @@ pub(crate) struct Loop<const L: usize> {
     skip_from: usize,
     inv_ps: V<L>,
     keep: bool,
-    /// wide lanes' stage derivatives and stage state (k1…k4, the stage state), kept between
-    /// steps (one lane's are fresh locals each step, `grid_step`)
-    k: [X<L>; 5],
     /// how many samples the delay line has taken
     n_samples: usize,
 }
@@ -270,7 +282,6 @@ impl<const L: usize> Group<L> {
             skip_from: (sim.t_skip / sim.dt - 1e-9).ceil().max(0.0) as usize,
             inv_ps: 1.0 / self.plant.ps,
             keep,
-            k: [[V::splat(0.0); NX]; 5],
             n_samples: 0,
         };
         let parts = Parts {
@@ -419,12 +430,16 @@ impl<const L: usize> Group<L> {
         pt: &mut Parts<L>,
         x: &mut X<L>,
         act: &[usize],
+        wide: [&mut X<L>; 5],
         p: &Point<L>,
         held: &Ctl<L>,
         sampled: bool,
         i: usize,
         traj: &mut [f64],
     ) -> bool {
+        // a compiled structure's list is a constant here (its loops unroll); the general
+        // list is read once before the loop by the caller (re-read per step, it costs 8-12 %)
+        let act = if FAST == 0 { act } else { self.act::<FAST>() };
         let f = self.fl::<FAST>();
         let sim = &self.sim;
         let dt = sim.dt;
@@ -440,7 +455,6 @@ impl<const L: usize> Group<L> {
             skip_from,
             inv_ps,
             keep,
-            k,
             ..
         } = lp;
         let Parts { acc, implicit, .. } = pt;
@@ -451,9 +465,10 @@ impl<const L: usize> Group<L> {
         let mut one;
         let [k1, k2, k3, k4, tmp] = if L == 1 {
             one = [[V::splat(0.0); NX]; 5];
-            &mut one
+            let [a, b, c, d, e] = &mut one;
+            [a, b, c, d, e]
         } else {
-            k
+            wide
         };
         let aux = self.rhs::<FAST, true>(t, false, x, s0, noise, sampled, k1);
         // record the grid point; v·0 is NaN exactly when v is not finite, so one sum of
