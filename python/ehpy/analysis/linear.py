@@ -237,11 +237,9 @@ def _phi_reference_gains(sc: Scenario) -> np.ndarray:
     ])
 
 
-def closed_matrices(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
-    """The closed loop at (x3, xv, u): continuous when the law runs continuously, else the
-    sampled-data loop over one control period (plant held by ZOH, law at the samples, observers
-    by explicit Euler at the period, as the core runs them). Inputs :data:`CLOSED_INPUTS`,
-    outputs :data:`CLOSED_OUTPUTS`."""
+def _padded_parts(sc: Scenario, x3: float, xv: float, u: float) -> tuple[Any, ...]:
+    """`loop_parts` with the law's gains on (x1, x2, x3) padded to all the plant's states:
+    (parts, A, B, plant states, observer states, kx, aox)."""
     lp = loop_parts(sc, x3, xv, u)
     pa, pb = lp.plant.a, lp.plant.b
     npl, no = pa.shape[0], lp.aoo.shape[0]
@@ -249,6 +247,15 @@ def closed_matrices(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
     kx[:3] = lp.kx
     aox = np.zeros((no, npl))
     aox[:, :3] = lp.aox
+    return lp, pa, pb, npl, no, kx, aox
+
+
+def closed_matrices(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
+    """The closed loop at (x3, xv, u): continuous when the law runs continuously, else the
+    sampled-data loop over one control period (plant held by ZOH, law at the samples, observers
+    by explicit Euler at the period, as the core runs them). Inputs :data:`CLOSED_INPUTS`,
+    outputs :data:`CLOSED_OUTPUTS`."""
+    lp, pa, pb, npl, no, kx, aox = _padded_parts(sc, x3, xv, u)
     k = np.concatenate([kx, lp.ko])
     # inputs: yd, ẏd, ÿd, yd‴, d
     kin = np.concatenate([lp.kr, [0.0]])
@@ -294,13 +301,7 @@ def closed_matrices(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
 def loop_gain(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
     """The loop broken at the plant input: the SISO L from an injected u to the law's u, with
     the sign for negative feedback (closed loop = L / (1 + L) at the break), for margins."""
-    lp = loop_parts(sc, x3, xv, u)
-    pa, pb = lp.plant.a, lp.plant.b
-    npl, no = pa.shape[0], lp.aoo.shape[0]
-    kx = np.zeros(npl)
-    kx[:3] = lp.kx
-    aox = np.zeros((no, npl))
-    aox[:, :3] = lp.aox
+    lp, pa, pb, npl, no, kx, aox = _padded_parts(sc, x3, xv, u)
     period = sc.resolved["sim"]["control_period"]
     n = npl + no
     if period > 0:
