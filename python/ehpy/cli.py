@@ -45,7 +45,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if not is_law_spec(args.controller):
             raise ScenarioError("--controller", "--controller", args.controller, 'must be "path/to/laws.py:Name" '
                                 "(a law written in Python; a built-in one is --set controller.kind=...)")
-        law = load_law(args.controller, None, "--controller")
+        law = load_law(args.controller, None, "--controller", "--controller")
     try:
         r = simulate(sc, force=True if args.force else None, controller=law)
     except LawError as e:  # the law's own failure: the run's status 5, said in one line

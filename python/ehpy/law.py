@@ -55,9 +55,11 @@ def is_law_spec(text: str) -> bool:
     return bool(sep) and path.endswith(".py") and attr.isidentifier()
 
 
-def load_law(spec: str, base: str | os.PathLike[str] | None = None, source: str = "") -> Any:
+def load_law(spec: str, base: str | os.PathLike[str] | None = None, source: str = "",
+             key: str = "controllers") -> Any:
     """Loads ``path/to/laws.py:Name`` (path relative to ``base``): a class is instantiated with
-    no arguments, any other callable is returned as it is.
+    no arguments, any other callable is returned as it is. ``source`` and ``key`` name where the
+    spec was written, for the error.
 
     Raises
     ------
@@ -69,7 +71,7 @@ def load_law(spec: str, base: str | os.PathLike[str] | None = None, source: str 
     if not path.is_absolute() and base is not None:
         path = Path(base) / path
     if not path.is_file():
-        raise ScenarioError(source, "controllers", spec, f"no such file {os.fspath(path)!r}")
+        raise ScenarioError(source, key, spec, f"no such file {os.fspath(path)!r}")
     mod_name = "ehpy_law_" + hashlib.sha1(os.fspath(path.resolve()).encode()).hexdigest()[:12]
     try:
         ispec = importlib.util.spec_from_file_location(mod_name, path)
@@ -77,13 +79,13 @@ def load_law(spec: str, base: str | os.PathLike[str] | None = None, source: str 
         mod = importlib.util.module_from_spec(ispec)
         ispec.loader.exec_module(mod)
     except Exception as e:  # the user's file: any error is bad input
-        raise ScenarioError(source, "controllers", spec, f"importing it failed: {type(e).__name__}: {e}") from e
+        raise ScenarioError(source, key, spec, f"importing it failed: {type(e).__name__}: {e}") from e
     obj = getattr(mod, attr, None)
     if obj is None or not callable(obj):
-        raise ScenarioError(source, "controllers", spec, f"{os.fspath(path)} has no callable {attr!r}")
+        raise ScenarioError(source, key, spec, f"{os.fspath(path)} has no callable {attr!r}")
     law = obj() if isinstance(obj, type) else obj
     if not callable(law):
-        raise ScenarioError(source, "controllers", spec, f"{attr}() is not callable (a law needs __call__)")
+        raise ScenarioError(source, key, spec, f"{attr}() is not callable (a law needs __call__)")
     try:
         law.ehpy_name = attr
     except (AttributeError, TypeError):
@@ -99,7 +101,10 @@ def _check_u(u: Any, n: int, name: str, t: float) -> Any:
     if isinstance(u, (int, float, np.integer, np.floating)):
         return float(u)
     try:
-        a = np.asarray(u, dtype=np.float64)
+        a = np.asarray(u)
+        if a.dtype.kind not in "iuf":  # a string "1.0" would convert: refuse it as a string
+            raise TypeError(a.dtype)
+        a = a.astype(np.float64)
     except (TypeError, ValueError) as e:
         raise LawError(f"law {name!r} returned {type(u).__name__} at t = {t:g} s: u must be a number"
                        f" or a float array of shape ({n},)") from e
@@ -117,6 +122,23 @@ def _split(out: Any, name: str, t: float) -> tuple[Any, dict[str, Any] | None]:
             raise LawError(f"law {name!r} returned a mapping without 'u' at t = {t:g} s (keys: {', '.join(map(str, out))})")
         return out["u"], {k: v for k, v in out.items() if k != "u"}
     return out, None
+
+
+def _signal(key: str, col: list[Any], n: int, name: str, times: list[float]) -> np.ndarray:
+    """A recorded law signal as a (T, N) float array, or a LawError naming the first bad value."""
+    rows = []
+    for v, t in zip(col, times):
+        a = None
+        try:
+            a = np.asarray(v)
+            if a.dtype.kind not in "iufb":
+                raise TypeError(a.dtype)
+            rows.append(np.broadcast_to(a.astype(np.float64), (n,)))
+        except (TypeError, ValueError) as e:
+            what = f"shape {a.shape}" if a is not None and a.dtype.kind in "iufb" else type(v).__name__
+            raise LawError(f"law {name!r} returned signal {key!r} as {what} at t = {t:g} s: a signal must be"
+                           " a number" + (f" or a float array of shape ({n},)" if n > 1 else "")) from e
+    return np.asarray(rows)
 
 
 def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.ndarray], n: int, keep: bool,
@@ -209,7 +231,7 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     if extra_t:
         law_signals["t"] = np.asarray(extra_t)
         for k, col in extras.items():
-            a = np.asarray([np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in col])  # (T, N)
+            a = _signal(k, col, n, name, extra_t)  # (T, N)
             law_signals[k] = a[:, 0] if scalar else a.T
     if scalar:
         traj = res["traj"][0]

@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..law import LAW_MARKER, load_law
+from ..law import LAW_ERROR, LAW_MARKER, LawError, load_law
 from ..result import atomic_write
 from ..scenario import Scenario
 from ..simulate import simulate_batch
@@ -56,8 +56,16 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
         cb: Callable[[int], None] | bool = False
         if progress is not None:
             cb = functools.partial(_offset_progress, progress, c * m)
-        b = simulate_batch(sc, over, keep="trajectories" if trajectories else "metrics", threads=threads,
-                           progress=cb, first_index=int(first), controller=law)
+        keep = "trajectories" if trajectories else "metrics"
+        try:
+            b = simulate_batch(sc, over, keep=keep, threads=threads, progress=cb, first_index=int(first),
+                               controller=law)
+        except LawError as e:
+            # a law that returned no control input: its runs get status 5 as if it had raised
+            # (the core fills the shapes), the other controllers of the study go on
+            b = simulate_batch(sc, over, keep=keep, threads=threads, first_index=int(first),
+                               controller=functools.partial(_refuse, e))
+            b.invalid.update((int(i), str(e)) for i in np.flatnonzero(b.status == LAW_ERROR))
         for i, name in enumerate(names):
             metrics[c, :, i] = b.metrics[name]
         for i, why in b.invalid.items():
@@ -68,6 +76,10 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
                 v = model.signal(b.trajectories, s)
                 traj.setdefault(s, np.empty((len(scenarios), m, len(t))))[c] = v
     return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons}
+
+
+def _refuse(error: LawError, t: float, meas: Any, ref: Any, state: Any) -> Any:
+    raise error
 
 
 def _offset_progress(report: Callable[[int], None], base: int, done: int) -> None:

@@ -221,7 +221,10 @@ def _law_marker(source: str, base_dir: Path, c: str, sc: Scenario) -> str:
     if not sc.get("sim.control_period") > 0:
         raise ScenarioError(source, "controllers", c, "a law written in Python runs at the control period: "
                             "set sim.control_period > 0 in the scenario or in [set]")
-    load_law(os.fspath(full) + ":" + attr, None, source)
+    try:
+        load_law(os.fspath(full) + ":" + attr, None, source)
+    except ScenarioError as e:  # the controller as the study file writes it
+        raise ScenarioError(source, "controllers", c, e.allowed) from None
     digest = hashlib.sha256(full.read_bytes()).hexdigest()[:16]
     return f"{LAW_MARKER}{full.resolve()}:{attr} {digest}"
 
