@@ -95,3 +95,19 @@ def test_window_metrics_agree_with_core_metrics():
     wm = analysis.window_metrics(r, 0.5)
     for k in ("rmse_e", "max_abs_e", "mean_abs_e", "std_abs_e", "rms_u", "rms_vhat_err", "rms_dhat_err"):
         assert wm[k] == pytest.approx(r.metrics[k], rel=1e-9), k
+
+
+def test_lab_section_says_where_dob2_makes_tracking_worse(reproduced):
+    # an independent reading of the lab table: every row whose DOB 1 + 2 rmse exceeds its DOB 1
+    # rmse must be named in the text below the table, and the status column says which is which
+    text = (reproduced / "report.md").read_text()
+    lab = text.split("## The paper's controller on a lab servo", 1)[1].split("\n## ", 1)[0]
+    header = next(ln for ln in lab.splitlines() if ln.startswith("| plant |"))
+    assert header.rstrip(" |").endswith("status, DOB 1 and DOB 1 + 2")
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in lab.splitlines() if ln.startswith("| ")]
+    rows = [r for r in rows if r[0].endswith(" alone")]
+    assert len(rows) == 5
+    worse = [r[0].removesuffix(" alone") for r in rows if float(r[3]) > float(r[1])]
+    for name in worse:
+        assert f"DOB 2 does not help everywhere: with the {name} alone" in lab
+    assert lab.count("DOB 2 does not help everywhere") == len(worse)

@@ -193,7 +193,7 @@ def _lab_section(w: Any, R: dict[str, Result], figs: dict[str, str]) -> None:
       "10 kHz); each row switches one effect on alone.\n")
     if "lab" in figs:
         w(f"![lab servo]({figs['lab']})\n")
-    w("| plant | rmse e, DOB 1 [m] | max abs e, DOB 1 [m] | rmse e, DOB 1 + 2 [m] | max abs e, DOB 1 + 2 [m] | status |")
+    w("| plant | rmse e, DOB 1 [m] | max abs e, DOB 1 [m] | rmse e, DOB 1 + 2 [m] | max abs e, DOB 1 + 2 [m] | status, DOB 1 and DOB 1 + 2 |")
     w("|---|---|---|---|---|---|")
     rows = [("ideal", "without the unmodelled effects")]
     rows += [(k, v[0] + " alone") for k, v in LAB_EFFECTS.items()]
@@ -209,6 +209,12 @@ def _lab_section(w: Any, R: dict[str, Result], figs: dict[str, str]) -> None:
       f"against {_fmt(ideal)} m without the unmodelled effects (DOB 1 only). With every effect on, DOB 2 "
       f"(l3 = {LAB_L3:g}) gives rmse {_fmt(R['lab_all_dob2'].metrics['rmse_e'])} m against "
       f"{_fmt(R['lab_all'].metrics['rmse_e'])} m with DOB 1 alone.\n")
+    # DOB 2 is not a free gain: say where adding it made the tracking worse
+    worse = [k for k in LAB_EFFECTS if R[f"lab_{k}_dob2"].metrics["rmse_e"] > R[f"lab_{k}"].metrics["rmse_e"]]
+    for k in worse:
+        w(f"DOB 2 does not help everywhere: with the {LAB_EFFECTS[k][0]} alone it raises rmse from "
+          f"{_fmt(R[f'lab_{k}'].metrics['rmse_e'])} m to {_fmt(R[f'lab_{k}_dob2'].metrics['rmse_e'])} m "
+          "(DOB 1 only against DOB 1 + 2).\n")
 
 
 def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = True) -> Path:

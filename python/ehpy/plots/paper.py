@@ -161,7 +161,7 @@ def lab_servo_figure(R: Mapping[str, Result]) -> Any:
     ax[1].legend(loc="upper right", fontsize=8)
     ax[2].plot(a.t, a["pa"] / 1e6, lw=1, label="$p_A$ (cap side)")
     ax[2].plot(a.t, a["pb"] / 1e6, lw=1, label="$p_B$ (rod side)")
-    ax[2].set_ylabel("chamber pressure [MPa]")
+    ax[2].set_ylabel("chamber pressure [MPa]\n(lab servo, DOB 1)")
     ax[2].set_xlabel("time [s]")
     ax[2].legend(loc="upper right", fontsize=8)
     for x in ax:
