@@ -114,7 +114,8 @@ def load_data(data: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[dict[st
     return cols, src
 
 
-def _check_data(cols: dict[str, np.ndarray], src: str, n_keys: int) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+def _check_data(cols: dict[str, np.ndarray], src: str, n_keys: int,
+                two_chamber: bool = False) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     given = ", ".join(cols) or "none"
     if "y" not in cols and "x1" in cols:
         cols["y"] = cols["x1"]
@@ -128,6 +129,9 @@ def _check_data(cols: dict[str, np.ndarray], src: str, n_keys: int) -> tuple[np.
     channels = {"y": cols["y"]}
     if "x3" in cols:
         channels["x3"] = cols["x3"]
+    elif "pa" in cols and two_chamber:
+        # the two-chamber plant has both pressures: fit each (its x3 weighs pb by ab/aa)
+        channels["pa"], channels["pb"] = cols["pa"], cols["pb"]
     elif "pa" in cols:
         # the load-pressure cylinder's x3 is the chamber difference (equal areas)
         channels["x3"] = cols["pa"] - cols["pb"]
@@ -200,8 +204,9 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     ----------
     data : str, path or mapping
         A ``.csv`` with a header or an ``.npz`` with columns ``t``, ``u``, ``y`` and optionally
-        ``x3`` (or ``pa`` and ``pb``), or a mapping of arrays. The time base must be uniform,
-        every sample finite.
+        ``x3`` (or ``pa`` and ``pb``: two channels on a two-chamber plant, their difference
+        as x3 otherwise), or a mapping of arrays. The time base must be uniform, every sample
+        finite.
     scenario : Scenario, str or path
         The model to fit (its values of ``keys`` are the starting point).
     keys : sequence of str
@@ -244,7 +249,7 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
         raise ScenarioError(sc.source, "model", sc.model, "fitting replays the servo plant: model = \"servo\"")
     cols, src = load_data(data)
     p0 = _check_keys(sc, list(keys))
-    t, u, channels = _check_data(cols, src, len(p0))
+    t, u, channels = _check_data(cols, src, len(p0), sc.get("plant.cylinder") == "two-chamber")
     # the start is the scenario's x0: a noisy first sample would bias the whole fit
     run = replay_scenario(sc, t, u)
     names = list(p0)
