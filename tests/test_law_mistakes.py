@@ -135,3 +135,13 @@ def test_the_cli_names_the_option_for_a_missing_law(tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert "controllers = 'laws.py:Missing'" in p.stderr  # as the study file writes it
     assert not (tmp_path / "out").exists()
+
+
+def test_a_class_that_needs_arguments_is_bad_input(tmp_path):
+    (tmp_path / "k.py").write_text("class K:\n    def __init__(self, gain):\n        self.gain = gain\n"
+                                   "    def __call__(self, t, meas, ref, state):\n        return 0.0\n")
+    p = subprocess.run([sys.executable, "-m", "ehpy", "simulate", "paper", "--set", f"sim.control_period={TC}",
+                        "--controller", "k.py:K"], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    assert "K() with no arguments failed: TypeError" in p.stderr

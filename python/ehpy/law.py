@@ -83,7 +83,11 @@ def load_law(spec: str, base: str | os.PathLike[str] | None = None, source: str 
     obj = getattr(mod, attr, None)
     if obj is None or not callable(obj):
         raise ScenarioError(source, key, spec, f"{os.fspath(path)} has no callable {attr!r}")
-    law = obj() if isinstance(obj, type) else obj
+    try:
+        law = obj() if isinstance(obj, type) else obj
+    except Exception as e:  # the user's class: a constructor that needs arguments is bad input
+        raise ScenarioError(source, key, spec, f"{attr}() with no arguments failed: {type(e).__name__}: {e}"
+                            " (a class is instantiated with no arguments: give its parameters defaults)") from e
     if not callable(law):
         raise ScenarioError(source, key, spec, f"{attr}() is not callable (a law needs __call__)")
     try:
