@@ -145,3 +145,19 @@ def test_a_class_that_needs_arguments_is_bad_input(tmp_path):
     assert p.returncode == 2, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     assert "K() with no arguments failed: TypeError" in p.stderr
+
+
+class BadReset:
+    def reset(self, n_runs):
+        raise ValueError("no reset")
+
+    def __call__(self, t, meas, ref, state):
+        return 0.0
+
+
+def test_a_reset_that_raises_is_a_law_error():
+    with pytest.raises(LawError, match=r"law 'BadReset' raised in reset\(1\): ValueError: no reset"):
+        ehpy.simulate(paper(), controller=BadReset())
+    b = ehpy.simulate_batch(paper(), {"plant.m": np.array([9.0, 11.0])}, controller=BadReset())
+    assert b.status.tolist() == [LAW_ERROR] * 2
+    assert all("raised in reset(2)" in b.invalid[i] for i in range(2))

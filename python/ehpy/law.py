@@ -186,15 +186,23 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
         m, r = st.meas, st.refs
         meas = {k: m[i] for k, i in st.meas_rows}
         ref = {k: r[i] for i, k in enumerate(st.ref_names)}
+    failure: str | None = None
+    t: float | None = 0.0
     reset = getattr(law, "reset", None)
     if callable(reset):
-        reset(n)
+        try:
+            reset(n)
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:  # as a law that raised at its first sample
+            failure = f"law {name!r} raised in reset({n}): {type(e).__name__}: {e}"
+            if scalar:
+                raise LawError(failure) from e
+            t = None
     state: dict[str, Any] = {}
     extra_t: list[float] = []
     extras: dict[str, list[Any]] = {}
     record = keep or scalar
-    failure: str | None = None
-    t: float | None = 0.0
     first = True
     advance = st.advance
     while t is not None:
