@@ -43,3 +43,9 @@ class ScenarioError(ValueError):
             super().__init__(f"{where}{key} = {value!r}: {allowed}")
         else:
             super().__init__(f"{where}{allowed}")
+
+
+class UnusedKeyWarning(UserWarning):
+    """A changed key that no run of the scenario reads (another key shadows it, e.g. plant.ap
+    beside a two-chamber cylinder's plant.aa and plant.ab). Varying such a key in a batch or a
+    study is refused with a :class:`ScenarioError`."""

@@ -8,6 +8,7 @@ rest, flattens it for the core and knows its keys.
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
@@ -15,7 +16,7 @@ from typing import Any
 
 from . import _toml
 from ._toml import dumps as dumps_toml
-from .errors import ScenarioError
+from .errors import ScenarioError, UnusedKeyWarning
 from .models import MODELS as _MODELS
 from .models import Model, get
 from .models.servo import PLANT_MODEL, SERVO_SCHEMA, to_core
@@ -255,7 +256,12 @@ class Scenario:
         """
         raw = copy.deepcopy(self.raw)
         self.model_impl.pin(raw, self.resolved)
-        return Scenario(self.edited(raw, changes), self.source)
+        new = Scenario(self.edited(raw, changes), self.source)
+        for key, value in changes.items():
+            why = new.model_impl.unused(new.resolved, key)
+            if why:  # one value may be part of a consistent set; an override or [vary] is refused
+                warnings.warn(f"{self.source}: {key} = {value!r}: {why}", UnusedKeyWarning, stacklevel=2)
+        return new
 
     def edited(self, raw: dict[str, Any], changes: Mapping[str, Any], source: str | None = None) -> dict[str, Any]:
         """raw with dotted keys set as :meth:`replace` sets them (without pinning anything)."""

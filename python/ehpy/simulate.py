@@ -180,6 +180,9 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         if k not in allowed:
             raise ScenarioError(sc.source, k, "override", "not a numeric scenario key"
                                 + (did_you_mean(k, allowed) or ";") + " numeric keys: " + ", ".join(sorted(allowed)))
+        why = model.unused(sc.resolved, k)
+        if why:
+            raise ScenarioError(sc.source, k, "override", why)
         raw = np.asarray(overrides[k])
         if raw.dtype.kind not in "iuf":
             # complex, text, booleans and mixed objects are no numbers (np.float64 would cast them)

@@ -79,6 +79,11 @@ class Model(abc.ABC):
         """Sets a dotted key in raw data, as a batch override of it would."""
         set_dotted(raw, key, value, source)
 
+    def unused(self, resolved: Mapping[str, Any], key: str) -> str | None:
+        """Why a change of ``key`` would not change any run of this scenario (a key another one
+        shadows), or None; a change of such a key is refused."""
+        return None
+
     @abc.abstractmethod
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
         """What the core's functions for this model take."""

@@ -244,6 +244,21 @@ class ServoModel(Model):
             return
         set_dotted(raw, key, value, source)
 
+    def unused(self, resolved: Mapping[str, Any], key: str) -> str | None:
+        # the two-chamber plant reads its own keys; these of the load-pressure plant it reads
+        # at most as defaults (docs/model.md), so a change of them alone moves nothing
+        p = resolved["plant"]
+        if p["cylinder"] != "two-chamber":
+            return None
+        head, tail = "changes nothing: the two-chamber plant's ", "; the controller's is controller.model.{k}"
+        if key == "plant.ctl":
+            return head + "leakage is plant.cil and plant.cel" + tail.format(k="ctl")
+        if key == "plant.ap" and p["aa"] > 0 and p["ab"] > 0:
+            return head + "areas are plant.aa and plant.ab (ap only stands in for a 0)" + tail.format(k="ap")
+        if key == "plant.vt" and p["va0"] > 0 and p["vb0"] > 0:
+            return head + "volumes are plant.va0 and plant.vb0 (vt/2 only stands in for a 0)" + tail.format(k="vt")
+        return None
+
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
         return to_core(resolved)
 

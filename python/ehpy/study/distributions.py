@@ -136,6 +136,9 @@ def _parse_dist(source: str, key: str, spec: Any, sc: Scenario) -> Dist:
             raise ScenarioError(source, f"{where}.{k}", spec[k], f"unknown key for dist = \"{dist}\"; allowed: "
                                 + ", ".join(allowed))
     model = sc.model_impl
+    why = model.unused(sc.resolved, key)
+    if why:
+        raise ScenarioError(source, where, spec, f"{key}: {why}")
     kspec = model.key_spec(sc.resolved, key)
     try:
         nominal = model.nominal(sc.resolved, key)
