@@ -115,7 +115,7 @@ def test_a_study_with_trajectories_and_a_bad_law(tmp_path):
 def test_the_cli_study_with_a_bad_law_is_one_line_and_exit_3(tmp_path):
     f = _study(tmp_path, ["backstepping-dob", "laws.py:text_signal", "laws.py:none"], envelope=2)
     p = subprocess.run([sys.executable, "-m", "ehpy", "montecarlo", str(f), "--out", str(tmp_path / "out")],
-                       capture_output=True, text=True, timeout=120)
+                       check=False, capture_output=True, text=True, timeout=120)
     assert p.returncode == 3, p.stderr
     assert "Traceback" not in p.stderr
     assert (tmp_path / "out" / "metrics.parquet").is_file() and (tmp_path / "out" / "summary.md").is_file()
@@ -124,14 +124,14 @@ def test_the_cli_study_with_a_bad_law_is_one_line_and_exit_3(tmp_path):
 def test_the_cli_names_the_option_for_a_missing_law(tmp_path):
     (tmp_path / "laws.py").write_text(LAWS)
     p = subprocess.run([sys.executable, "-m", "ehpy", "simulate", "paper", "--set", f"sim.control_period={TC}",
-                        "--controller", "laws.py:Missing"], capture_output=True, text=True, timeout=60,
+                        "--controller", "laws.py:Missing"], check=False, capture_output=True, text=True, timeout=60,
                        cwd=tmp_path)
     assert p.returncode == 2
     assert p.stderr.strip().splitlines() == [
         "ehpy: error: --controller: --controller = 'laws.py:Missing': laws.py has no callable 'Missing'"]
     f = _study(tmp_path, ["laws.py:Missing"])
     p = subprocess.run([sys.executable, "-m", "ehpy", "montecarlo", str(f), "--out", str(tmp_path / "out")],
-                       capture_output=True, text=True, timeout=60)
+                       check=False, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert "controllers = 'laws.py:Missing'" in p.stderr  # as the study file writes it
     assert not (tmp_path / "out").exists()
@@ -141,7 +141,7 @@ def test_a_class_that_needs_arguments_is_bad_input(tmp_path):
     (tmp_path / "k.py").write_text("class K:\n    def __init__(self, gain):\n        self.gain = gain\n"
                                    "    def __call__(self, t, meas, ref, state):\n        return 0.0\n")
     p = subprocess.run([sys.executable, "-m", "ehpy", "simulate", "paper", "--set", f"sim.control_period={TC}",
-                        "--controller", "k.py:K"], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+                        "--controller", "k.py:K"], check=False, capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert p.returncode == 2, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     assert "K() with no arguments failed: TypeError" in p.stderr
