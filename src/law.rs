@@ -351,6 +351,15 @@ impl ServoStepper {
         if let Ok(v) = u.cast::<PyFloat>() {
             let v = v.value();
             self.u_buf.iter_mut().for_each(|x| *x = v);
+        } else if let Some(a) = u
+            .cast::<PyArray1<f64>>()
+            .ok()
+            // SAFETY: read once here, with the GIL held, before any Python code can run
+            .and_then(|a| unsafe { a.as_slice() }.ok())
+            .filter(|a| a.len() == self.n)
+        {
+            // a float array of the right shape: copied without the borrow checks' bookkeeping
+            self.u_buf.copy_from_slice(a);
         } else if let Ok(a) = u.extract::<PyReadonlyArray1<'_, f64>>() {
             let a = a.as_array();
             if a.len() != self.n {

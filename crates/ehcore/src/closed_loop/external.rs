@@ -20,6 +20,9 @@ use crate::model::{cylinder, valve};
 pub const MEAS: [&str; 10] = [
     "y", "x3", "ps", "xv", "v", "v_hat", "d_hat", "d3_hat", "pa", "pb",
 ];
+/// The estimators a law outside the core can use, updated once per period.
+const OBSERVERS: [usize; 5] = [ix::Z0, ix::Z1, ix::Z2, ix::P, ix::R];
+
 /// The reference offered with them.
 pub const REFS: [&str; 4] = ["yd", "yd_dot", "yd_ddot", "yd_dddot"];
 
@@ -143,13 +146,12 @@ impl<const L: usize> External<L> {
         let rows = [m.y, m.x3, m.ps, m.xv, v, v_hat, d_hat, d3_hat, m.pa, m.pb];
         let r = &self.p.s0.refs;
         let rr = [r.yd, r.yd1, r.yd2, r.yd3];
-        for l in 0..L.min(stride - at) {
-            for (k, v) in rows.iter().enumerate() {
-                meas[k * stride + at + l] = v.0[l];
-            }
-            for (k, v) in rr.iter().enumerate() {
-                refs[k * stride + at + l] = v.0[l];
-            }
+        let w = L.min(stride - at);
+        for (k, v) in rows.iter().enumerate() {
+            meas[k * stride + at..][..w].copy_from_slice(&v.0[..w]);
+        }
+        for (k, v) in rr.iter().enumerate() {
+            refs[k * stride + at..][..w].copy_from_slice(&v.0[..w]);
         }
     }
 
@@ -205,9 +207,14 @@ impl<const L: usize> External<L> {
             return true;
         }
         let (v, v_hat, d_hat, d3_hat) = self.estimates();
-        let d = self.observer_rates(v, u);
+        let rates = self.observer_rates(v, u);
         let g = &self.g;
-        g.estimators_step(&mut self.x, &d);
+        // the estimators' Euler step (`Group::estimators_step` on the states a law outside
+        // the core has: no PID integrator or filter)
+        let tc = V::splat(g.sim.control_period);
+        for (j, d) in OBSERVERS.into_iter().zip(rates) {
+            self.x[j] = self.x[j] + tc * d;
+        }
         self.held = Ctl {
             u,
             v_hat,
@@ -247,13 +254,19 @@ impl<const L: usize> External<L> {
     }
 
     /// The estimators' rates at the sample with the law's u (as `Group::controller` has them
-    /// with its own u).
+    /// with its own u), in `OBSERVERS` order; zero for those the structure does not run.
     #[inline(always)]
-    fn observer_rates(&self, v: V<L>, u: V<L>) -> X<L> {
+    fn observer_rates(&self, v: V<L>, u: V<L>) -> [V<L>; OBSERVERS.len()] {
         let (g, x, f, s) = (&self.g, &self.x, &self.g.flags, &self.m);
         let (gn, m, k) = (&g.gains, &g.model, &g.k);
         let (y, x3) = (s.y, s.x3);
-        let mut d = [V::splat(0.0); NX];
+        // a small array: an X<L> here is 18 vectors zeroed every period
+        let mut d = [V::splat(0.0); OBSERVERS.len()];
+        const Z0: usize = 0;
+        const Z1: usize = 1;
+        const Z2: usize = 2;
+        const P: usize = 3;
+        const R: usize = 4;
         if f.order2 {
             let (a, b, c) = levant::order2(
                 [x[ix::Z0], x[ix::Z1], x[ix::Z2]],
@@ -262,24 +275,24 @@ impl<const L: usize> External<L> {
                 k.sqrt_l,
                 k.cbrt_l,
             );
-            d[ix::Z0] = a;
-            d[ix::Z1] = b;
-            d[ix::Z2] = c;
+            d[Z0] = a;
+            d[Z1] = b;
+            d[Z2] = c;
         } else {
             let (a, b) = levant::order1(x[ix::Z0], x[ix::Z1], y, gn.levant_l, k.sqrt_l);
-            d[ix::Z0] = a;
-            d[ix::Z1] = b;
+            d[Z0] = a;
+            d[Z1] = b;
         }
         if f.kind == ControllerKind::BacksteppingDob {
             let (_, dp) = dob::force(x[ix::P], gn.l0, m.m, m.k, m.b, m.ap, y, v, x3);
-            d[ix::P] = dp;
+            d[P] = dp;
             if f.dob2 {
                 let ps_c = if f.supply_measured { s.ps } else { m.ps };
                 let xv_c = m.kv * u.sat(g.plant.u_max);
                 let ql = valve::load_flow(k.cdw_m, xv_c, x3, ps_c, k.inv_rho_m);
                 let f3 = cylinder::pressure_rate(k.c4m, m.ap, m.ctl, v, x3, ql);
                 let (_, dr) = dob::pressure(x[ix::R], gn.l3, x3, f3);
-                d[ix::R] = dr;
+                d[R] = dr;
             }
         }
         d
