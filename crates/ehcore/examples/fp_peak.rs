@@ -46,22 +46,46 @@ mod peak {
             return;
         }
         let mul = rate!(
-            "vmulsd xmm0, xmm0, xmm15", "vmulsd xmm1, xmm1, xmm15", "vmulsd xmm2, xmm2, xmm15",
-            "vmulsd xmm3, xmm3, xmm15", "vmulsd xmm4, xmm4, xmm15", "vmulsd xmm5, xmm5, xmm15",
-            "vmulsd xmm6, xmm6, xmm15", "vmulsd xmm7, xmm7, xmm15", "vmulsd xmm8, xmm8, xmm15",
-            "vmulsd xmm9, xmm9, xmm15", "vmulsd xmm10, xmm10, xmm15", "vmulsd xmm11, xmm11, xmm15"
+            "vmulsd xmm0, xmm0, xmm15",
+            "vmulsd xmm1, xmm1, xmm15",
+            "vmulsd xmm2, xmm2, xmm15",
+            "vmulsd xmm3, xmm3, xmm15",
+            "vmulsd xmm4, xmm4, xmm15",
+            "vmulsd xmm5, xmm5, xmm15",
+            "vmulsd xmm6, xmm6, xmm15",
+            "vmulsd xmm7, xmm7, xmm15",
+            "vmulsd xmm8, xmm8, xmm15",
+            "vmulsd xmm9, xmm9, xmm15",
+            "vmulsd xmm10, xmm10, xmm15",
+            "vmulsd xmm11, xmm11, xmm15"
         );
         let add = rate!(
-            "vaddsd xmm0, xmm0, xmm15", "vaddsd xmm1, xmm1, xmm15", "vaddsd xmm2, xmm2, xmm15",
-            "vaddsd xmm3, xmm3, xmm15", "vaddsd xmm4, xmm4, xmm15", "vaddsd xmm5, xmm5, xmm15",
-            "vaddsd xmm6, xmm6, xmm15", "vaddsd xmm7, xmm7, xmm15", "vaddsd xmm8, xmm8, xmm15",
-            "vaddsd xmm9, xmm9, xmm15", "vaddsd xmm10, xmm10, xmm15", "vaddsd xmm11, xmm11, xmm15"
+            "vaddsd xmm0, xmm0, xmm15",
+            "vaddsd xmm1, xmm1, xmm15",
+            "vaddsd xmm2, xmm2, xmm15",
+            "vaddsd xmm3, xmm3, xmm15",
+            "vaddsd xmm4, xmm4, xmm15",
+            "vaddsd xmm5, xmm5, xmm15",
+            "vaddsd xmm6, xmm6, xmm15",
+            "vaddsd xmm7, xmm7, xmm15",
+            "vaddsd xmm8, xmm8, xmm15",
+            "vaddsd xmm9, xmm9, xmm15",
+            "vaddsd xmm10, xmm10, xmm15",
+            "vaddsd xmm11, xmm11, xmm15"
         );
         let mix = rate!(
-            "vmulsd xmm0, xmm0, xmm15", "vaddsd xmm1, xmm1, xmm15", "vmulsd xmm2, xmm2, xmm15",
-            "vaddsd xmm3, xmm3, xmm15", "vmulsd xmm4, xmm4, xmm15", "vaddsd xmm5, xmm5, xmm15",
-            "vmulsd xmm6, xmm6, xmm15", "vaddsd xmm7, xmm7, xmm15", "vmulsd xmm8, xmm8, xmm15",
-            "vaddsd xmm9, xmm9, xmm15", "vmulsd xmm10, xmm10, xmm15", "vaddsd xmm11, xmm11, xmm15"
+            "vmulsd xmm0, xmm0, xmm15",
+            "vaddsd xmm1, xmm1, xmm15",
+            "vmulsd xmm2, xmm2, xmm15",
+            "vaddsd xmm3, xmm3, xmm15",
+            "vmulsd xmm4, xmm4, xmm15",
+            "vaddsd xmm5, xmm5, xmm15",
+            "vmulsd xmm6, xmm6, xmm15",
+            "vaddsd xmm7, xmm7, xmm15",
+            "vmulsd xmm8, xmm8, xmm15",
+            "vaddsd xmm9, xmm9, xmm15",
+            "vmulsd xmm10, xmm10, xmm15",
+            "vaddsd xmm11, xmm11, xmm15"
         );
         println!("mul {mul:.2} add {add:.2} mix {mix:.2} scalar FP instructions per ns");
     }
