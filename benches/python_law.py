@@ -3,9 +3,10 @@
 1. One run of the paper at control_period = 1e-4 (dt = 1e-5): a trivial Python law returning a
    constant against the built-in sampled law. The difference divided by the number of control
    periods is the loop's overhead per period beyond the law's own time (target <= 3 us).
-2. A 256-run batch: the paper's law in Python, vectorised with NumPy, against the built-in law's
-   batch (target: <= 2x its time), on one thread and on two; the law's own time per period (the
-   part no second core can share) is timed apart.
+2. A 256-run batch: the paper's law in Python, vectorised with NumPy (about 50 array operations a
+   period), and docs/laws.md's sliding-mode law (about 8), against the built-in law's batch
+   (target: <= 2x its time), on one thread and on two; the laws' own time per period (the part
+   no second core can share) is timed apart.
 
     python benches/python_law.py [--t-end T] [--repeat R] [--runs N] [--threads 1,2]
 
@@ -27,7 +28,8 @@ import ehpy
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests", "laws"))
-from paper_laws import Backstepping  # the paper's law from its equations
+# the paper's law from its equations, and docs/laws.md's sliding mode
+from paper_laws import Backstepping, SlidingMode
 
 
 def timed(fn):
@@ -75,6 +77,7 @@ def main() -> None:
         return 0.0
 
     law = Backstepping()
+    smc = SlidingMode()
     m = medians({"builtin": lambda: ehpy.simulate(sc), "const": lambda: ehpy.simulate(sc, controller=const),
                  "paper": lambda: ehpy.simulate(sc, controller=law)}, args.repeat)
     over = (m["const"] - m["builtin"]) / periods * 1e6
@@ -90,18 +93,22 @@ def main() -> None:
     for th in threads:
         cases[("builtin", th)] = lambda th=th: ehpy.simulate_batch(sc, ov, threads=th)
         cases[("paper", th)] = lambda th=th: ehpy.simulate_batch(sc, ov, threads=th, controller=law)
+        cases[("smc", th)] = lambda th=th: ehpy.simulate_batch(sc, ov, threads=th, controller=smc)
         cases[("const", th)] = lambda th=th: ehpy.simulate_batch(sc, ov, threads=th,
                                                                  controller=lambda t, m, r, s: 0.0)
     cases[("paper", None)] = lambda: ehpy.simulate_batch(sc, ov, controller=law)
     b = medians(cases, args.repeat)
     tl = law_time(law, sc, n, periods)
-    print(f"{n}-run batch, {periods} periods (medians of {args.repeat}); the law alone: {tl * 1e6:.1f} us per period "
-          f"({tl * periods:.3f} s in all)")
-    print("| threads | built-in law | paper's law in Python | ratio (target <= 2) | constant Python law | ratio |")
-    print("|---|---|---|---|---|---|")
+    ts = law_time(smc, sc, n, periods)
+    print(f"{n}-run batch, {periods} periods (medians of {args.repeat}); the laws alone: the paper's "
+          f"{tl * 1e6:.1f} us per period ({tl * periods:.3f} s in all), sliding mode {ts * 1e6:.1f} us")
+    print("| threads | built-in law | paper's law in Python | ratio (target <= 2) | sliding mode in Python | ratio "
+          "| constant Python law | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
     for th in threads:
-        tb, tp, tcst = b[("builtin", th)], b[("paper", th)], b[("const", th)]
-        print(f"| {th} | {tb:.3f} s | {tp:.3f} s | {tp / tb:.2f}x | {tcst:.3f} s | {tcst / tb:.2f}x |")
+        tb, tp, tsm, tcst = b[("builtin", th)], b[("paper", th)], b[("smc", th)], b[("const", th)]
+        print(f"| {th} | {tb:.3f} s | {tp:.3f} s | {tp / tb:.2f}x | {tsm:.3f} s | {tsm / tb:.2f}x | {tcst:.3f} s "
+              f"| {tcst / tb:.2f}x |")
     best_builtin = min(b[("builtin", th)] for th in threads)
     print(f"default threads (the Python-law batch's own choice): paper's law {b[('paper', None)]:.3f} s, "
           f"{b[('paper', None)] / best_builtin:.2f}x the fastest built-in batch")
