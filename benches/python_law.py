@@ -4,7 +4,7 @@
    constant against the built-in sampled law. The difference divided by the number of control
    periods is the loop's overhead per period beyond the law's own time (target <= 3 us).
 2. A 256-run batch: the paper's law in Python, vectorised with NumPy (about 50 array operations a
-   period), and docs/laws.md's sliding-mode law (about 8), against the built-in law's batch
+   period), and the sliding-mode law of docs/examples/python-law.md (about 8), against the built-in law's batch
    (target: <= 2x its time), on one thread and on two; the laws' own time per period (the part
    no second core can share) is timed apart.
 
@@ -28,7 +28,7 @@ import ehpy
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests", "laws"))
-# the paper's law from its equations, and docs/laws.md's sliding mode
+# the paper's law from its equations, and the sliding mode of docs/examples/python-law.md
 from paper_laws import Backstepping, SlidingMode
 
 
