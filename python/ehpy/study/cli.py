@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from .._toml import parse_value
+from ..errors import ScenarioError
 from .resume import default_out
 from .runner import run_study
 from .spec import builtin_study_names, load_study
@@ -24,13 +26,26 @@ def add_montecarlo_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks on a Dask distributed scheduler")
     p.add_argument("--resume", action="store_true", help="complete an interrupted study in DIR")
     p.add_argument("--chunk-size", type=int, metavar="N", dest="chunk_size", help="samples per chunk")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="a scenario key over the study's [set] (repeatable), e.g. --set sim.t_end=0.3")
+    p.add_argument("--n", type=int, metavar="N", help="samples, over the study's n")
     p.set_defaults(func=cmd_montecarlo)
     return p
 
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     """Runs ``ehpy montecarlo``; ScenarioError and KeyboardInterrupt propagate to main()."""
-    spec = load_study(args.study)
+    changes: dict[str, Any] = {}
+    for item in args.set or []:
+        if "=" not in item:
+            raise ScenarioError("--set", item, item, "must be KEY=VALUE, e.g. sim.t_end=0.3")
+        k, v = item.split("=", 1)
+        changes[k.strip()] = parse_value(v.strip())
+    if args.n is not None:
+        if args.n < 1:
+            raise ScenarioError("--n", "n", args.n, "must be an integer >= 1")
+        changes["n"] = args.n
+    spec = load_study(args.study, changes=changes)
     st = run_study(spec, out=args.out or default_out(spec), client=args.scheduler, progress=True, threads=args.threads,
                    resume=args.resume, chunk_size=args.chunk_size)
     if args.resume and not st.runs_this_call:

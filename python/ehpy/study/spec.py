@@ -180,9 +180,16 @@ class StudySpec:
         return self._hash
 
 
-def load_study(study: str | os.PathLike | Mapping[str, Any] | StudySpec, source: str | None = None) -> StudySpec:
-    """Reads and validates a study: a file path, a built-in study name, or a dict of its contents."""
+def load_study(study: str | os.PathLike | Mapping[str, Any] | StudySpec, source: str | None = None,
+               changes: Mapping[str, Any] | None = None) -> StudySpec:
+    """Reads and validates a study: a file path, a built-in study name, or a dict of its contents.
+
+    ``changes`` (``ehpy montecarlo --set``) are dotted scenario keys added to the study's
+    ``[set]`` table, over what it sets, and ``n`` for the number of samples; the study is then
+    read as if its file said so (its hash too, so a resume must give the same changes)."""
     if isinstance(study, StudySpec):
+        if changes:
+            raise ScenarioError(study.source, "", "", "changes apply to a study file or name, not a read study")
         return study
     base_dir = Path.cwd()
     name = "study"
@@ -208,6 +215,16 @@ def load_study(study: str | os.PathLike | Mapping[str, Any] | StudySpec, source:
             raw = _toml.loads(text)
         except _toml.TOMLDecodeError as e:
             raise ScenarioError(source, "", "", f"TOML syntax error: {e}") from None
+    if changes:
+        raw = dict(raw)
+        setv = raw.get("set", {})
+        fixed = _flatten(setv, "", lambda v: "t" in v) if isinstance(setv, dict) else setv
+        for k, v in changes.items():
+            if k == "n":
+                raw["n"] = v
+            elif isinstance(fixed, dict):
+                fixed[k] = v
+        raw["set"] = fixed
     return _parse_study(raw, source, base_dir, name)
 
 
