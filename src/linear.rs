@@ -4,7 +4,9 @@
 use crate::servo::servo_config;
 use ehcore::closed_loop::NX;
 use ehcore::solve::guidance::Loop;
-use ehcore::solve::linear::{closed_loop_rhs, loop_matrices, sampled_map, Matrix, STATES};
+use ehcore::solve::linear::{
+    closed_loop_rhs, law_at_sample, loop_matrices, plant_rhs, sampled_map, Matrix, STATES,
+};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray2};
 use pyo3::exceptions::PyValueError;
@@ -85,10 +87,53 @@ fn servo_rhs(
     Ok((dx.to_vec(), u))
 }
 
+fn state(x: Vec<f64>) -> PyResult<[f64; NX]> {
+    x.try_into().map_err(|v: Vec<f64>| {
+        PyValueError::new_err(format!("x has {} entries, not {NX}", v.len()))
+    })
+}
+
+/// The plant's derivatives at (t, x) (x in the order of SERVO_STATES) with u held and load
+/// force d; the controller states' entries are 0.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn servo_plant_rhs(
+    numbers: &Bound<'_, PyDict>,
+    texts: &Bound<'_, PyDict>,
+    tables: &Bound<'_, PyDict>,
+    t: f64,
+    x: Vec<f64>,
+    u: f64,
+    d: f64,
+) -> PyResult<Vec<f64>> {
+    let c = servo_config(numbers, texts, tables)?;
+    Ok(plant_rhs(&c, t, &state(x)?, u, d).to_vec())
+}
+
+/// (u, rates): the law from the measurements meas = (y, load pressure, x2) and the controller
+/// states in x, with the reference refs = (yd, ẏd, ÿd, yd‴); u before the limit and the
+/// controller states' rates (the other entries 0).
+#[pyfunction]
+fn servo_law(
+    numbers: &Bound<'_, PyDict>,
+    texts: &Bound<'_, PyDict>,
+    tables: &Bound<'_, PyDict>,
+    t: f64,
+    x: Vec<f64>,
+    meas: [f64; 3],
+    refs: [f64; 4],
+) -> PyResult<(f64, Vec<f64>)> {
+    let c = servo_config(numbers, texts, tables)?;
+    let (u, rates) = law_at_sample(&c, t, &state(x)?, meas, refs);
+    Ok((u, rates.to_vec()))
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SERVO_STATES", STATES.to_vec())?;
     m.add_function(wrap_pyfunction!(servo_loop_matrices, m)?)?;
     m.add_function(wrap_pyfunction!(servo_sampled_map, m)?)?;
     m.add_function(wrap_pyfunction!(servo_rhs, m)?)?;
+    m.add_function(wrap_pyfunction!(servo_plant_rhs, m)?)?;
+    m.add_function(wrap_pyfunction!(servo_law, m)?)?;
     Ok(())
 }

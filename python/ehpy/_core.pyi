@@ -21,7 +21,9 @@ __all__ = [
     "circuit_guidance",
     "circuit_metric_names",
     "servo_guidance",
+    "servo_law",
     "servo_loop_matrices",
+    "servo_plant_rhs",
     "servo_rhs",
     "servo_sampled_map",
     "servo_schema",
@@ -126,6 +128,27 @@ def servo_rhs(
     refs: list[float] | None = None,
     d: float | None = None,
 ) -> tuple[list[float], float]: ...
+# the plant's derivatives at (t, x) with u held and load force d (controller states' entries 0)
+def servo_plant_rhs(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    t: float,
+    x: list[float],
+    u: float,
+    d: float,
+) -> list[float]: ...
+# (u before the limit, controller states' rates) of the law from meas = (y, load pressure, x2)
+# and the controller states in x, with refs = (yd and its first three derivatives)
+def servo_law(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    t: float,
+    x: list[float],
+    meas: tuple[float, float, float],
+    refs: tuple[float, float, float, float],
+) -> tuple[float, list[float]]: ...
 
 LAW_MEAS: list[str]
 LAW_REFS: list[str]
