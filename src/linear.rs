@@ -110,10 +110,11 @@ fn servo_plant_rhs(
     Ok(plant_rhs(&c, t, &state(x)?, u, d).to_vec())
 }
 
-/// (u, rates): the law from the measurements meas = (y, load pressure, x2) and the controller
-/// states in x, with the reference refs = (yd, ẏd, ÿd, yd‴); u before the limit and the
-/// controller states' rates (the other entries 0).
+/// (u, rates, refs): the law from the measurements meas = (y, load pressure, x2) and the controller
+/// states in x, with the reference refs = (yd, ẏd, ÿd, yd‴) (None: the scenario's at t); u before the limit and the
+/// controller states' rates (the other entries 0) and the reference it used.
 #[pyfunction]
+#[pyo3(signature = (numbers, texts, tables, t, x, meas, refs=None))]
 fn servo_law(
     numbers: &Bound<'_, PyDict>,
     texts: &Bound<'_, PyDict>,
@@ -121,11 +122,11 @@ fn servo_law(
     t: f64,
     x: Vec<f64>,
     meas: [f64; 3],
-    refs: [f64; 4],
-) -> PyResult<(f64, Vec<f64>)> {
+    refs: Option<[f64; 4]>,
+) -> PyResult<(f64, Vec<f64>, [f64; 4])> {
     let c = servo_config(numbers, texts, tables)?;
-    let (u, rates) = law_at_sample(&c, t, &state(x)?, meas, refs);
-    Ok((u, rates.to_vec()))
+    let (u, rates, used) = law_at_sample(&c, t, &state(x)?, meas, refs);
+    Ok((u, rates.to_vec(), used))
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -171,14 +171,17 @@ def test_levant_is_linearised_with_exact_velocity_and_says_so():
 
 
 def test_lab_effects_left_out_of_the_linear_model_are_said():
-    # the linear model is the load-pressure servo: a lab plant's valve, friction, delay... are not in it
+    # a lab plant's valve, chambers, friction and delay are in the linear model
+    # (tests/test_linear_lab.py); its quantisation, end stops and friction's stick are not
     lab = ehpy.Scenario.builtin("lab-servo").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.0, "plant.fc": 0.0})
     with pytest.warns(linear.LinearizationWarning, match="not in the linear model"):
-        g = linear.linearize(lab, "plant", at=0.05)
+        g = linear.linearize(lab, "plant", at=0.0)
     note = next(n for n in g.ehpy_notes if n.startswith("not in the linear model"))
-    for key in ("plant.cylinder", "plant.valve_wn", "plant.fs", "sim.delay", "noise.position_quant"):
+    for key in ("plant.fs", "Stribeck friction at rest", "plant.x_min", "noise.position_quant"):
         assert key in note
-    assert g.state_labels == ["x1", "x2", "x3"]  # no valve states: the note is why
+    for key in ("plant.cylinder", "plant.valve_wn", "sim.delay"):
+        assert key not in note
+    assert g.state_labels == ["x1", "x2", "pa", "pb", "xv", "xvd"]
     with warnings.catch_warnings():
         warnings.simplefilter("error", linear.LinearizationWarning)
         assert linear.linearize(paper(), "plant").ehpy_notes == []

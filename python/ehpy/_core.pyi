@@ -138,8 +138,9 @@ def servo_plant_rhs(
     u: float,
     d: float,
 ) -> list[float]: ...
-# (u before the limit, controller states' rates) of the law from meas = (y, load pressure, x2)
-# and the controller states in x, with refs = (yd and its first three derivatives)
+# (u before the limit, controller states' rates, the reference used) of the law from meas = (y, load pressure, x2)
+# and the controller states in x, with refs = (yd and its first three derivatives; None: the
+# scenario's at t)
 def servo_law(
     numbers: dict[str, float],
     texts: dict[str, str],
@@ -147,8 +148,8 @@ def servo_law(
     t: float,
     x: list[float],
     meas: tuple[float, float, float],
-    refs: tuple[float, float, float, float],
-) -> tuple[float, list[float]]: ...
+    refs: tuple[float, float, float, float] | None = None,
+) -> tuple[float, list[float], list[float]]: ...
 
 LAW_MEAS: list[str]
 LAW_REFS: list[str]

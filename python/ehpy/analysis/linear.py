@@ -35,14 +35,21 @@ LEVANT_NOTE = ("velocity = \"levant\": the differentiator has no derivative at z
                "linearised with v_hat = x2 (an exact differentiator)")
 
 
-def _not_linearised(sc: Scenario) -> str | None:
+def _friction_at_rest(sc: Scenario, x2: float) -> bool:
+    """Stribeck friction's stick: |x2| within 3·v_eps, where its tanh is a switch, not a slope."""
+    p = sc.resolved["plant"]
+    return (p["fc"] > 0 or p["fs"] > 0) and abs(x2) < 3.0 * p["v_eps"]
+
+
+def _not_linearised(sc: Scenario, op: OperatingPoint | None = None) -> str | None:
     """The lab-plant effects the scenario has that the linear model leaves out, said as a note."""
-    p, sim = sc.resolved["plant"], sc.resolved["sim"]
+    p = sc.resolved["plant"]
+    at_rest = op is None or _friction_at_rest(sc, op.x2)
     left = [name for name, on in (
-        ('plant.cylinder = "two-chamber" (taken as the load-pressure cylinder)', p["cylinder"] == "two-chamber"),
-        ("plant.valve_wn (the second-order servo valve)", p["valve_wn"] > 0),
-        ("plant.fc, plant.fs (Stribeck friction)", p["fc"] > 0 or p["fs"] > 0),
-        ("sim.delay (the DSP's delay)", sim["delay"] > 0),
+        ("plant.fc, plant.fs (Stribeck friction at rest, |x2| < 3·v_eps: its stick is a switch; "
+         "linearised with the viscous plant.b only)", (p["fc"] > 0 or p["fs"] > 0) and at_rest),
+        ("plant.x_min, plant.x_max (the end stops; their contact only where the operating point is in it)",
+         math.isfinite(p["x_min"]) or math.isfinite(p["x_max"])),
         ("noise.position_quant (the sensor's quantisation)", sc.resolved["noise"]["position_quant"] > 0),
     ) if on]
     return "not in the linear model: " + "; ".join(left) if left else None
@@ -67,12 +74,39 @@ def _as_scenario(sc: Scenario | str | os.PathLike[str]) -> Scenario:
 
 @dataclass(frozen=True)
 class OperatingPoint:
-    """Where the model is linearised: time, load pressure x3 [Pa], spool xv [m], u."""
+    """Where the model is linearised: time, load pressure x3 [Pa], spool xv [m], u; and the
+    position x1 [m], velocity x2 [m/s], load force d [N] and the core's whole state there
+    (``state``, in the order of ``ehpy._core.SERVO_STATES``: what the run's signals give, the
+    spool velocity and the PID's states taken as 0)."""
 
     t: float
     x3: float
     xv: float
     u: float
+    x1: float = 0.0
+    x2: float = 0.0
+    d: float = 0.0
+    state: tuple[float, ...] = field(default=(), repr=False)
+
+
+def _core_state(sc: Scenario, sig: dict[str, float]) -> tuple[float, ...]:
+    """The core's state from a run's signals at one time (see :class:`OperatingPoint`)."""
+    names = list(_core.SERVO_STATES)
+    x = np.zeros(len(names))
+    ix = names.index
+    p, ctl = sc.resolved["plant"], sc.resolved["controller"]
+    x[ix("x1")], x[ix("x2")], x[ix("xv")] = sig["x1"], sig["x2"], sig["xv"]
+    if p["cylinder"] == "two-chamber":
+        x[ix("x3")], x[ix("pb")] = sig["pa"], sig["pb"]
+    else:
+        x[ix("x3")] = sig["x3"]
+    x[ix("z0")], x[ix("z1")] = sig["x1"], sig["v_hat"]
+    v = sig["x2"] if ctl["velocity"] == "measured" else sig["v_hat"]
+    # d_hat = p − l0·m·v (DOB 1), D̂3 = r + l3·x3 (DOB 2)
+    x[ix("p")] = sig["d_hat"] + ctl["l0"] * ctl["model"]["m"] * v
+    x[ix("r")] = sig["d3_hat"] - ctl["l3"] * sig["x3"]
+    x[ix("f0")] = sig["yd"]
+    return tuple(float(v) for v in x)
 
 
 def operating_point(sc: Scenario, at: float = 0.0) -> OperatingPoint:
@@ -90,7 +124,12 @@ def operating_point(sc: Scenario, at: float = 0.0) -> OperatingPoint:
     if r.status == 1:
         raise ScenarioError(sc.source, "at", at, f"the run stopped (non-finite state) at t = {r.t[-1]:.4g} s, "
                             "before reaching this time")
-    return OperatingPoint(float(r.t[i]), float(r["x3"][i]), float(r["xv"][i]), float(r["u"][i]))
+    names = ("x1", "x2", "x3", "xv", "u", "d", "v_hat", "d_hat", "d3_hat", "yd", "pa", "pb")
+    sig = {k: float(r[k][i]) for k in names if k in r.signals}
+    sig.setdefault("pa", sig["x3"])
+    sig.setdefault("pb", 0.0)
+    return OperatingPoint(float(r.t[i]), sig["x3"], sig["xv"], sig["u"], sig["x1"], sig["x2"], sig["d"],
+                          _core_state(sc, sig))
 
 
 def _check_servo(sc: Scenario) -> None:
@@ -126,9 +165,12 @@ class Matrices:
     dt: float = 0.0
 
 
-def plant_matrices(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
+def plant_matrices(sc: Scenario, x3: float, xv: float, u: float, op: OperatingPoint | None = None) -> Matrices:
     """The plant (u held) linearised at (x3, xv, u): states x1, x2, x3 (and xv with spool lag),
-    input u, outputs y, x3 (and xv)."""
+    input u, outputs y, x3 (and xv). A lab plant (:func:`lab_plant`) is linearised at the
+    whole operating point ``op`` instead (see :func:`plant_fd`)."""
+    if lab_plant(sc):
+        return plant_fd(sc, op if op is not None else _bare_point(sc, x3, xv, u))[0]
     p = sc.resolved["plant"]
     _, _, held = _core.servo_loop_matrices(*sc.core_args(), x3, xv)
     c4, kq, _ = _valve(p, x3, xv)
@@ -181,15 +223,20 @@ class LoopParts:
     kind: str
 
 
-def loop_parts(sc: Scenario, x3: float, xv: float, u: float) -> LoopParts:
-    """The law and observers linearised at (x3, xv, u), beside the plant (see :class:`LoopParts`)."""
-    ctl = sc.resolved["controller"]
-    if ctl["kind"] == "none":
+def loop_parts_checks(sc: Scenario, u: float) -> None:
+    """A law to close the loop with, and u inside its limit at the operating point."""
+    if sc.resolved["controller"]["kind"] == "none":
         raise ScenarioError(sc.source, "controller.kind", "none", "no law to close the loop with; "
                             "use loop = \"plant\"")
     if _saturated(sc, u):
         raise ScenarioError(sc.source, "at", "", f"u = {u:.4g} is at its limit plant.u_max there: the loop is "
                             "open at this point; linearise at another time")
+
+
+def loop_parts(sc: Scenario, x3: float, xv: float, u: float) -> LoopParts:
+    """The law and observers linearised at (x3, xv, u), beside the plant (see :class:`LoopParts`)."""
+    loop_parts_checks(sc, u)
+    ctl = sc.resolved["controller"]
     p = sc.resolved["plant"]
     plant = plant_matrices(sc, x3, xv, u)
     # the law's share of ẋ3 is (4βe/Vt)·Kq·kv·u at the spool the law commands (no lag)
@@ -237,92 +284,292 @@ def _phi_reference_gains(sc: Scenario) -> np.ndarray:
     ])
 
 
-def _padded_parts(sc: Scenario, x3: float, xv: float, u: float) -> tuple[Any, ...]:
-    """`loop_parts` with the law's gains on (x1, x2, x3) padded to all the plant's states:
-    (parts, A, B, plant states, observer states, kx, aox)."""
-    lp = loop_parts(sc, x3, xv, u)
-    pa, pb = lp.plant.a, lp.plant.b
-    npl, no = pa.shape[0], lp.aoo.shape[0]
-    kx = np.zeros(npl)
-    kx[:3] = lp.kx
-    aox = np.zeros((no, npl))
-    aox[:, :3] = lp.aox
-    return lp, pa, pb, npl, no, kx, aox
+#: What the law measures, in the order of ``ehpy._core.servo_law``'s ``meas``: the position,
+#: the load pressure it sees and the velocity (with ``velocity = "measured"``).
+MEAS = ("y", "x3", "x2")
+
+_IX = {name: i for i, name in enumerate(_core.SERVO_STATES)}
 
 
-def closed_matrices(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
-    """The closed loop at (x3, xv, u): continuous when the law runs continuously, else the
-    sampled-data loop over one control period (plant held by ZOH, law at the samples, observers
-    by explicit Euler at the period, as the core runs them). Inputs :data:`CLOSED_INPUTS`,
-    outputs :data:`CLOSED_OUTPUTS`."""
-    lp, pa, pb, npl, no, kx, aox = _padded_parts(sc, x3, xv, u)
-    k = np.concatenate([kx, lp.ko])
-    # inputs: yd, ẏd, ÿd, yd‴, d
-    kin = np.concatenate([lp.kr, [0.0]])
+def lab_plant(sc: Scenario) -> bool:
+    """Whether the plant has the lab effects linearised from the core's own right-hand side
+    (two chambers, the second-order valve, Stribeck friction) rather than the load-pressure
+    model's closed-form Jacobian."""
+    p = sc.resolved["plant"]
+    return p["cylinder"] == "two-chamber" or p["valve_wn"] > 0 or p["fc"] > 0 or p["fs"] > 0
+
+
+def _bare_point(sc: Scenario, x3: float, xv: float, u: float) -> OperatingPoint:
+    """An operating point from (x3, xv, u) alone: at rest at x1 = 0, the chambers about Ps/2."""
+    p = sc.resolved["plant"]
+    x = np.zeros(len(_IX))
+    x[_IX["xv"]] = xv
+    if p["cylinder"] == "two-chamber":
+        aa, ab = _areas(p)
+        pb = 0.5 * (p["ps"] + p["pt"])
+        x[_IX["pb"]], x[_IX["x3"]] = pb, x3 + ab / aa * pb
+    else:
+        x[_IX["x3"]] = x3
+    return OperatingPoint(0.0, x3, xv, u, state=tuple(float(v) for v in x))
+
+
+def _areas(p: dict[str, Any]) -> tuple[float, float]:
+    """The two-chamber cylinder's (aA, aB) (0 = plant.ap)."""
+    return p["aa"] or p["ap"], p["ab"] or p["ap"]
+
+
+def _fd_scenario(sc: Scenario, op: OperatingPoint) -> Scenario:
+    """The scenario the core's right-hand side is differentiated on: v̂ = x2 for Levant's
+    differentiator (as the closed-form model), and Stribeck friction off at rest (its stick)."""
+    ch: dict[str, Any] = {}
+    ctl = sc.resolved["controller"]
+    if ctl["kind"] in ("backstepping", "backstepping-dob") and ctl["velocity"] == "levant":
+        ch["controller.velocity"] = "measured"
+    if _friction_at_rest(sc, op.x2):
+        ch["plant.fc"], ch["plant.fs"] = 0.0, 0.0
+    return sc.replace(**ch) if ch else sc
+
+
+def _jacobian(f: Any, x0: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Central finite differences of f at x0, column j with step steps[j]."""
+    cols = []
+    for j, h in enumerate(steps):
+        xp, xm = x0.copy(), x0.copy()
+        xp[j] += h
+        xm[j] -= h
+        cols.append((np.asarray(f(xp)) - np.asarray(f(xm))) / (2.0 * h))
+    return np.array(cols).T
+
+
+def _plant_layout(sc: Scenario) -> tuple[list[str], list[int], np.ndarray]:
+    """The lab plant's state names, their indices in the core's state and their scales."""
+    p = sc.resolved["plant"]
+    names = ["x1", "x2"] + (["pa", "pb"] if p["cylinder"] == "two-chamber" else ["x3"])
+    core = ["x1", "x2"] + (["x3", "pb"] if p["cylinder"] == "two-chamber" else ["x3"])
+    scale = [1e-2, 1e-2] + [p["ps"]] * (len(names) - 2)
+    if p["valve_tau"] > 0:
+        names, core, scale = names + ["xv"], core + ["xv"], scale + [p["kv"]]
+    elif p["valve_wn"] > 0:
+        names, core = names + ["xv", "xvd"], core + ["xv", "xvd"]
+        scale += [p["kv"], p["kv"] * p["valve_wn"]]
+    return names, [_IX[c] for c in core], np.array(scale)
+
+
+def plant_fd(sc: Scenario, op: OperatingPoint) -> tuple[Matrices, np.ndarray, np.ndarray]:
+    """A lab plant (u held) linearised at ``op`` by central differences of the core's own
+    right-hand side (``_core.servo_plant_rhs``): (the plant's matrices, ∂f/∂d, and the map from
+    its states to what the law measures, :data:`MEAS`). States x1, x2, then pa, pb (two
+    chambers) or x3, then xv (spool lag) or xv, xvd (second-order valve); outputs y, x3 (the
+    load pressure the law sees) and xv where the spool is a state."""
+    fsc = _fd_scenario(sc, op)
+    args = fsc.core_args()
+    p = sc.resolved["plant"]
+    names, idx, scale = _plant_layout(sc)
+    x = np.array(op.state)
+    z0 = x[idx]
+
+    def f(z: np.ndarray, u: float, d: float) -> np.ndarray:
+        xx = x.copy()
+        xx[idx] = z
+        return np.array(_core.servo_plant_rhs(*args, op.t, list(xx), u, d))[idx]
+
+    steps = 1e-6 * np.maximum(np.abs(z0), scale)
+    a = _jacobian(lambda z: f(z, op.u, op.d), z0, steps)
+    hu, hd = 1e-6 * max(abs(op.u), 1.0), 1e-6 * max(abs(op.d), 100.0)
+    bu = np.zeros(len(names)) if _saturated(sc, op.u) else \
+        (f(z0, op.u + hu, op.d) - f(z0, op.u - hu, op.d)) / (2.0 * hu)
+    bd = (f(z0, op.u, op.d + hd) - f(z0, op.u, op.d - hd)) / (2.0 * hd)
+    n = len(names)
+    cm = np.zeros((3, n))
+    cm[0, 0], cm[2, 1] = 1.0, 1.0
+    if p["cylinder"] == "two-chamber":
+        aa, ab = _areas(p)
+        cm[1, 2], cm[1, 3] = 1.0, -ab / aa
+    else:
+        cm[1, 2] = 1.0
+    spool = "xv" in names
+    outputs = ["y", "x3"] + (["xv"] if spool else [])
+    c = np.zeros((len(outputs), n))
+    c[0], c[1] = cm[0], cm[1]
+    if spool:
+        c[2, names.index("xv")] = 1.0
+    m = Matrices(a, bu[:, None], c, np.zeros((len(outputs), 1)), names, ["u"], outputs)
+    return m, bd[:, None], cm
+
+
+@dataclass
+class LawModel:
+    """The loop in measurement form: the plant x' = a·x + bu·u + bd·d, what the law measures
+    m = cm·x (:data:`MEAS`), the law u = km·m + ko·o + kr·r and its observer (controller)
+    states o' = gm·m + go·o + gr·r, r the reference (yd, ẏd, ÿd, yd‴)."""
+
+    plant: Matrices
+    bd: np.ndarray
+    cm: np.ndarray
+    km: np.ndarray
+    ko: np.ndarray
+    kr: np.ndarray
+    gm: np.ndarray
+    go: np.ndarray
+    gr: np.ndarray
+    obs: list[str]
+
+
+def _observer_names(sc: Scenario) -> list[str]:
+    ctl = sc.resolved["controller"]
+    if ctl["kind"] == "backstepping-dob":
+        return ["p"] + (["r"] if ctl["l3"] > 0 else [])
+    if ctl["kind"] == "pid":
+        return ["pd", "pi"]
+    return []
+
+
+def law_fd(sc: Scenario, op: OperatingPoint) -> tuple[np.ndarray, ...]:
+    """The scenario's law at ``op`` by central differences of the core's own law
+    (``_core.servo_law``): (km, ko, kr, gm, go, gr) of :class:`LawModel`."""
+    fsc = _fd_scenario(sc, op)
+    args = fsc.core_args()
+    p = sc.resolved["plant"]
+    obs = _observer_names(sc)
+    oidx = [_IX[o] for o in obs]
+    x = np.array(op.state)
+    meas0 = np.array([op.x1, op.x3, op.x2])
+    _, _, r0 = _core.servo_law(*args, op.t, list(x), (op.x1, op.x3, op.x2))
+    oscale = {"p": 1e3, "r": p["ps"], "pd": 1e-3, "pi": 1e-3}
+    z0 = np.concatenate([meas0, x[oidx], r0])
+    scale = np.concatenate([[1e-2, p["ps"], 1e-2], [oscale[o] for o in obs], [1e-2, 1e-1, 1.0, 10.0]])
+    nm, no = 3, len(obs)
+
+    def g(z: np.ndarray) -> np.ndarray:
+        xx = x.copy()
+        xx[oidx] = z[nm:nm + no]
+        m, r = z[:nm], z[nm + no:]
+        u, rates, _ = _core.servo_law(*args, op.t, list(xx), (m[0], m[1], m[2]), (r[0], r[1], r[2], r[3]))
+        return np.concatenate([[u], np.array(rates)[oidx]])
+
+    j = _jacobian(g, z0, 1e-6 * np.maximum(np.abs(z0), scale))
+    km, ko, kr = j[0, :nm], j[0, nm:nm + no], j[0, nm + no:]
+    gm, go, gr = j[1:, :nm], j[1:, nm:nm + no], j[1:, nm + no:]
+    return km, ko, kr, gm, go, gr
+
+
+def law_model(sc: Scenario, x3: float, xv: float, u: float, op: OperatingPoint | None = None) -> LawModel:
+    """The loop at the operating point in measurement form (:class:`LawModel`): the closed-form
+    load-pressure model (:func:`loop_parts`), or for a lab plant (:func:`lab_plant`) the core's
+    own plant and law differentiated at the whole operating point ``op``."""
+    if not lab_plant(sc):
+        lp = loop_parts(sc, x3, xv, u)
+        npl = lp.plant.a.shape[0]
+        cm = np.zeros((3, npl))
+        cm[0, 0], cm[1, 2], cm[2, 1] = 1.0, 1.0, 1.0
+        order = [0, 2, 1]  # (x1, x2, x3) -> (y, x3, x2)
+        no = lp.aoo.shape[0]
+        return LawModel(lp.plant, lp.bd, cm, lp.kx[order], lp.ko, lp.kr, lp.aox[:, order].reshape(no, 3),
+                        lp.aoo, lp.bor, lp.obs)
+    loop_parts_checks(sc, u)
+    op = op if op is not None else _bare_point(sc, x3, xv, u)
+    plant, bd, cm = plant_fd(sc, op)
+    km, ko, kr, gm, go, gr = law_fd(sc, op)
+    return LawModel(plant, bd, cm, km, ko, kr, gm, go, gr, _observer_names(sc))
+
+
+@dataclass
+class _Augmented:
+    """The loop opened at the plant input, in its state z: z' (or z⁺) = a·z + bu·u + br·r + bd·d,
+    the law's u = k·z + kr·r."""
+
+    a: np.ndarray
+    bu: np.ndarray
+    br: np.ndarray
+    bd: np.ndarray
+    k: np.ndarray
+    kr: np.ndarray
+    states: list[str]
+    dt: float
+
+
+def _augmented(sc: Scenario, lm: LawModel) -> _Augmented:
+    """Continuous when the law is; else over one control period: the plant by ZOH, the law at
+    the samples, its observers by Euler, and with ``sim.delay`` = j the j past samples of what
+    the law measures as states, so the law reads those of j periods ago (exact in discrete
+    time)."""
+    pa, pb = lm.plant.a, lm.plant.b[:, 0]
+    npl, no = pa.shape[0], lm.go.shape[0]
     period = sc.resolved["sim"]["control_period"]
-    n = npl + no
+    if period <= 0:
+        n = npl + no
+        a = np.zeros((n, n))
+        a[:npl, :npl] = pa
+        a[npl:, :npl] = lm.gm @ lm.cm
+        a[npl:, npl:] = lm.go
+        bu, br, bd = np.zeros(n), np.zeros((n, 4)), np.zeros(n)
+        bu[:npl], bd[:npl] = pb, lm.bd[:, 0]
+        br[npl:] = lm.gr
+        k = np.concatenate([lm.km @ lm.cm, lm.ko])
+        return _Augmented(a, bu, br, bd, k, lm.kr, lm.plant.states + lm.obs, 0.0)
+    from scipy.linalg import expm
+    aug = np.zeros((npl + 2, npl + 2))
+    aug[:npl, :npl] = pa
+    aug[:npl, npl] = pb
+    aug[:npl, npl + 1] = lm.bd[:, 0]
+    e = expm(aug * period)
+    phi, gu, gd = e[:npl, :npl], e[:npl, npl], e[:npl, npl + 1]
+    j = int(sc.resolved["sim"]["delay"])
+    # only the channels the law reads are delayed
+    used = [i for i in range(3) if np.any(lm.km[i] != 0) or np.any(lm.gm[:, i] != 0)] if j else []
+    nw = len(used)
+    n = npl + no + j * nw
+    # what the law reads at a sample: S·z
+    sel = np.zeros((3, n))
+    if j == 0:
+        sel[:, :npl] = lm.cm
+    else:
+        last = npl + no + (j - 1) * nw
+        for q, i in enumerate(used):
+            sel[i, last + q] = 1.0
+    a = np.zeros((n, n))
+    a[:npl, :npl] = phi
+    a[npl:npl + no] = period * lm.gm @ sel
+    a[npl:npl + no, npl:npl + no] += np.eye(no) + period * lm.go
+    if j:
+        a[npl + no:npl + no + nw, :npl] = lm.cm[used]
+        for d in range(1, j):
+            r0, c0 = npl + no + d * nw, npl + no + (d - 1) * nw
+            a[r0:r0 + nw, c0:c0 + nw] = np.eye(nw)
+    bu, br, bd = np.zeros(n), np.zeros((n, 4)), np.zeros(n)
+    bu[:npl], bd[:npl] = gu, gd
+    br[npl:npl + no] = period * lm.gr
+    k = lm.km @ sel
+    k[npl:npl + no] += lm.ko
+    delayed = [f"{MEAS[i]}_d{d}" for d in range(1, j + 1) for i in used]
+    return _Augmented(a, bu, br, bd, k, lm.kr, lm.plant.states + lm.obs + delayed, period)
+
+
+def closed_matrices(sc: Scenario, x3: float, xv: float, u: float, op: OperatingPoint | None = None) -> Matrices:
+    """The closed loop at (x3, xv, u) (a lab plant: at ``op``, see :func:`law_model`):
+    continuous when the law runs continuously, else the sampled-data loop over one control
+    period (plant held by ZOH, law at the samples, observers by explicit Euler at the period,
+    as the core runs them, and the DSP's delay of ``sim.delay`` periods). Inputs
+    :data:`CLOSED_INPUTS`, outputs :data:`CLOSED_OUTPUTS`."""
+    z = _augmented(sc, law_model(sc, x3, xv, u, op))
+    n = len(z.states)
+    a = z.a + np.outer(z.bu, z.k)
+    b = np.zeros((n, 5))
+    b[:, :4] = np.outer(z.bu, z.kr) + z.br
+    b[:, 4] = z.bd
     c = np.zeros((2, n))
     c[0, 0] = 1.0
-    c[1, :] = k
+    c[1] = z.k
     dmat = np.zeros((2, 5))
-    dmat[1, :] = kin
-    if period <= 0:
-        a = np.zeros((n, n))
-        a[:npl, :npl] = pa + pb @ kx[None, :]
-        a[:npl, npl:] = pb @ lp.ko[None, :]
-        a[npl:, :npl] = aox
-        a[npl:, npl:] = lp.aoo
-        b = np.zeros((n, 5))
-        b[:npl, :4] = pb @ lp.kr[None, :]
-        b[:npl, 4:] = lp.bd
-        b[npl:, :4] = lp.bor
-        dt = 0.0
-    else:
-        from scipy.linalg import expm
-        aug = np.zeros((npl + 2, npl + 2))
-        aug[:npl, :npl] = pa
-        aug[:npl, npl] = pb[:, 0]
-        aug[:npl, npl + 1] = lp.bd[:, 0]
-        e = expm(aug * period)
-        phi, gu, gd = e[:npl, :npl], e[:npl, npl:npl + 1], e[:npl, npl + 1:]
-        a = np.zeros((n, n))
-        a[:npl, :npl] = phi + gu @ kx[None, :]
-        a[:npl, npl:] = gu @ lp.ko[None, :]
-        a[npl:, :npl] = period * aox
-        a[npl:, npl:] = np.eye(no) + period * lp.aoo
-        b = np.zeros((n, 5))
-        b[:npl, :4] = gu @ lp.kr[None, :]
-        b[:npl, 4:] = gd
-        b[npl:, :4] = period * lp.bor
-        dt = period
-    return Matrices(a, b, c, dmat, lp.plant.states + lp.obs, list(CLOSED_INPUTS), list(CLOSED_OUTPUTS), dt)
+    dmat[1, :4] = z.kr
+    return Matrices(a, b, c, dmat, z.states, list(CLOSED_INPUTS), list(CLOSED_OUTPUTS), z.dt)
 
 
-def loop_gain(sc: Scenario, x3: float, xv: float, u: float) -> Matrices:
+def loop_gain(sc: Scenario, x3: float, xv: float, u: float, op: OperatingPoint | None = None) -> Matrices:
     """The loop broken at the plant input: the SISO L from an injected u to the law's u, with
     the sign for negative feedback (closed loop = L / (1 + L) at the break), for margins."""
-    lp, pa, pb, npl, no, kx, aox = _padded_parts(sc, x3, xv, u)
-    period = sc.resolved["sim"]["control_period"]
-    n = npl + no
-    if period > 0:
-        from scipy.linalg import expm
-        aug = np.zeros((npl + 1, npl + 1))
-        aug[:npl, :npl] = pa
-        aug[:npl, npl] = pb[:, 0]
-        e = expm(aug * period)
-        pa, pb = e[:npl, :npl], e[:npl, npl:npl + 1]
-        aox, aoo = period * aox, np.eye(no) + period * lp.aoo
-    else:
-        aoo = lp.aoo
-    a = np.zeros((n, n))
-    a[:npl, :npl] = pa
-    a[npl:, :npl] = aox
-    a[npl:, npl:] = aoo
-    b = np.zeros((n, 1))
-    b[:npl] = pb
-    c = -np.concatenate([kx, lp.ko])[None, :]
-    return Matrices(a, b, c, np.zeros((1, 1)), lp.plant.states + lp.obs, ["u_in"], ["u_law"],
-                    max(period, 0.0))
+    z = _augmented(sc, law_model(sc, x3, xv, u, op))
+    return Matrices(z.a, z.bu[:, None], -z.k[None, :], np.zeros((1, 1)), z.states, ["u_in"], ["u_law"], z.dt)
 
 
 def to_statespace(m: Matrices, name: str) -> Any:
@@ -382,14 +629,14 @@ def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: fl
     op = operating_point(sc, at)
     notes: list[str] = []
     if loop == "plant":
-        sys = to_statespace(plant_matrices(sc, op.x3, op.xv, op.u), "plant")
+        sys = to_statespace(plant_matrices(sc, op.x3, op.xv, op.u, op), "plant")
     else:
         ctl = sc.resolved["controller"]
         if ctl["kind"] in ("backstepping-dob", "backstepping") and ctl["velocity"] == "levant":
             notes.append(LEVANT_NOTE)
             warnings.warn(LEVANT_NOTE, LinearizationWarning, stacklevel=2)
-        sys = to_statespace(closed_matrices(sc, op.x3, op.xv, op.u), "closed")
-    lab = _not_linearised(sc)
+        sys = to_statespace(closed_matrices(sc, op.x3, op.xv, op.u, op), "closed")
+    lab = _not_linearised(sc, op)
     if lab:
         notes.append(lab)
         warnings.warn(lab, LinearizationWarning, stacklevel=2)
@@ -464,7 +711,7 @@ def summarize(sc: Scenario | str | os.PathLike[str], at: float = 0.0) -> LoopSum
         warnings.simplefilter("ignore", LinearizationWarning)
         cl = linearize(sc, "closed", at)
     op = cl.ehpy_at
-    lg = to_statespace(loop_gain(sc, op.x3, op.xv, op.u), "loop")
+    lg = to_statespace(loop_gain(sc, op.x3, op.xv, op.u, op), "loop")
     gm, pm, _, wpc, wgc, _ = control.stability_margins(lg, returnall=False)
     poles = np.asarray(cl.poles())
     stable = bool(np.all(np.abs(poles) < 1)) if cl.dt else bool(np.all(poles.real < 0))

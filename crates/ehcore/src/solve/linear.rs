@@ -88,24 +88,26 @@ pub fn plant_rhs(c: &ServoConfig, t: f64, x: &[f64; NX], u: f64, d: f64) -> [f64
 
 /// The law at one evaluation from the measurements `meas` = (y, the load pressure it sees, the
 /// velocity x2 it reads when `velocity = "measured"`) and the controller states in `x`, with
-/// the reference (yd, ẏd, ÿd, yd‴): u (before the limit) and the rates of the controller
-/// states (the other entries 0). With a control period this is the sample's law, whose rates
+/// the reference (yd, ẏd, ÿd, yd‴) (None: the scenario's at t): u (before the limit) and the rates of the controller
+/// states (the other entries 0), and the reference it used. With a control period this is the sample's law, whose rates
 /// the run applies by one Euler step; without, the law inside the right-hand side.
 pub fn law_at_sample(
     c: &ServoConfig,
     t: f64,
     x: &[f64; NX],
     meas: [f64; 3],
-    refs: [f64; 4],
-) -> (f64, [f64; NX]) {
+    refs: Option<[f64; 4]>,
+) -> (f64, [f64; NX], [f64; 4]) {
     let g = Group::<1>::new([c]);
     let mut xs = x.map(|v| V([v]));
     xs[ix::X2] = V([meas[2]]);
     let mut sig = g.sig_exact(t, &xs);
-    sig.refs.yd = V([refs[0]]);
-    sig.refs.yd1 = V([refs[1]]);
-    sig.refs.yd2 = V([refs[2]]);
-    sig.refs.yd3 = V([refs[3]]);
+    if let Some(r) = refs {
+        sig.refs.yd = V([r[0]]);
+        sig.refs.yd1 = V([r[1]]);
+        sig.refs.yd2 = V([r[2]]);
+        sig.refs.yd3 = V([r[3]]);
+    }
     let mut dx = [V([0.0]); NX];
     let ps = g.plant.ps;
     let ctl = g.controller::<0>(
@@ -118,7 +120,9 @@ pub fn law_at_sample(
         &sig.refs,
         &mut dx,
     );
-    (ctl.u.0[0], dx.map(|v| v.0[0]))
+    let r = &sig.refs;
+    let used = [r.yd.0[0], r.yd1.0[0], r.yd2.0[0], r.yd3.0[0]];
+    (ctl.u.0[0], dx.map(|v| v.0[0]), used)
 }
 
 #[cfg(test)]
@@ -154,9 +158,10 @@ mod tests {
         x[ix::P] = 50.0;
         let refs = [2e-3, 0.01, 0.0, 0.0];
         let (dx, u) = closed_loop_rhs(&c, 0.1, &x, Some((refs, 30.0)));
-        let (u_law, rates) = law_at_sample(&c, 0.1, &x, [x[0], x[2], x[1]], refs);
+        let (u_law, rates, used) = law_at_sample(&c, 0.1, &x, [x[0], x[2], x[1]], Some(refs));
         let plant = plant_rhs(&c, 0.1, &x, u_law, 30.0);
         assert!((u - u_law).abs() <= 1e-12 * u.abs());
+        assert_eq!(used, refs);
         for i in [ix::X1, ix::X2, ix::X3] {
             assert!(
                 (dx[i] - plant[i]).abs() <= 1e-9 * dx[i].abs().max(1.0),
