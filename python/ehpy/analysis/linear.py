@@ -46,8 +46,8 @@ def _not_linearised(sc: Scenario, op: OperatingPoint | None = None) -> str | Non
     p = sc.resolved["plant"]
     at_rest = op is None or _friction_at_rest(sc, op.x2)
     left = [name for name, on in (
-        ("plant.fc, plant.fs (Stribeck friction at rest, |x2| < 3·v_eps: its stick is a switch; "
-         "linearised with the viscous plant.b only)", (p["fc"] > 0 or p["fs"] > 0) and at_rest),
+        (("plant.fc, plant.fs (Stribeck friction at rest, |x2| < 3·v_eps: its stick is a switch; "
+          "linearised with the viscous plant.b only)"), (p["fc"] > 0 or p["fs"] > 0) and at_rest),
         ("plant.x_min, plant.x_max (the end stops; their contact only where the operating point is in it)",
          math.isfinite(p["x_min"]) or math.isfinite(p["x_max"])),
         ("noise.position_quant (the sensor's quantisation)", sc.resolved["noise"]["position_quant"] > 0),
