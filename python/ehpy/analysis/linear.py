@@ -3,8 +3,10 @@
 ``linearize(sc, loop="plant")`` is the plant from u to y and x3 (and the spool position xv with
 spool lag); ``loop="closed"`` is the loop with the scenario's law and observers, from the
 reference and the load force to y and u, continuous or, for a sampled law, discrete-time at the
-control period. The matrices are those of the core's step-size guidance (the same analytic
-linearisation), evaluated at the operating point the run reaches at time ``at``. See
+control period (with the DSP's delay of ``sim.delay`` periods). For the load-pressure plant the
+matrices are those of the core's step-size guidance (the same analytic linearisation); a lab
+plant (two chambers, second-order valve, friction) is the core's own plant and law
+differentiated. Both are evaluated at the operating point the run reaches at time ``at``. See
 ``docs/linear.md``.
 """
 
@@ -588,11 +590,14 @@ def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: fl
     sc : Scenario, str or path
         A servo scenario (``model = "servo"``), a file or a built-in name.
     loop : {"plant", "closed"}
-        ``"plant"``: from ``u`` to ``y`` and ``x3`` (and ``xv`` with spool lag), u held.
+        ``"plant"``: from ``u`` to ``y`` and ``x3`` (and ``xv`` with spool lag or the
+        second-order valve), u held; a two-chamber cylinder's states are ``pa``, ``pb`` and its
+        ``x3`` output is the load pressure the law sees.
         ``"closed"``: the scenario's law and observers around the plant, from ``yd``, its first
         three derivatives ``yd_dot``, ``yd_ddot``, ``yd_dddot`` (the law uses all four) and the
         load force ``d`` to ``y`` and ``u``; discrete-time at ``sim.control_period`` when the
-        law is sampled (plant by ZOH, observers by Euler, as the core runs them).
+        law is sampled (plant by ZOH, observers by Euler, as the core runs them; with
+        ``sim.delay`` = j the j past samples of what the law measures are states).
     at : float
         Time [s] of the operating point: the run is simulated to ``at`` and linearised at the
         load pressure, spool opening and u it has there (0: the initial state).
