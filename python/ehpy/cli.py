@@ -229,8 +229,42 @@ def cmd_stability(args: argparse.Namespace) -> int:
     else:
         for line in guidance_lines(sc):
             print("  " + line)
+    for line in _lab_sampled_lines(sc):
+        print("  " + line)
     # a condition that fails is a result of a valid check: exit 3, like a run whose status is not 0
     return EXIT_OK if rep.holds else EXIT_NOT_OK
+
+
+def _lab_sampled_lines(sc) -> list[str]:  # type: ignore[no-untyped-def]
+    """The sampled loop with the lab plant's effects (docs/linear.md), which the guidance's
+    check leaves out: the closed loop linearised at t = 0 with the two chambers, the servo
+    valve and the DSP's delay. Needs python-control; said, not enforced."""
+    sim, p = sc.resolved["sim"], sc.resolved["plant"]
+    lab = (p["cylinder"] == "two-chamber" or p["valve_wn"] > 0 or p["fc"] > 0 or p["fs"] > 0
+           or sim.get("delay", 0) > 0)
+    if not lab or sim.get("control_period", 0.0) <= 0 or sc.resolved["controller"]["kind"] == "none":
+        return []
+    head = "the check above uses the load-pressure plant without the servo valve's dynamics or sim.delay"
+    try:
+        import warnings
+
+        import numpy as np
+
+        from .analysis.linear import LinearizationWarning, linearize
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", LinearizationWarning)
+            cl = linearize(sc, "closed", 0.0)
+    except ScenarioError as e:
+        return [head + f"; the lab plant's linearisation is not available here ({e.allowed})"]
+    poles = np.asarray(cl.poles())
+    r = float(np.max(np.abs(poles)))
+    k = int(np.argmax(np.abs(poles)))
+    f = abs(np.angle(poles[k])) / (2 * np.pi * cl.dt)
+    verdict = "stable" if r < 1 else "UNSTABLE"
+    name = sc.source.removeprefix("builtin:")
+    return [head + ";",
+            (f"with them (linearised at t = 0 s, docs/linear.md): spectral radius {r:.4f} ({verdict}), "
+             f"dominant pole at {f:.0f} Hz; see `ehpy linearize {name} --loop closed --at T`")]
 
 
 def build_parser() -> argparse.ArgumentParser:
