@@ -386,7 +386,7 @@ impl ServoStepper {
         let n_threads = self.threads.min(self.groups.len());
         if work > PARALLEL_STEPS && n_threads > 1 {
             if self.team.as_ref().map(Team::size) != Some(n_threads) {
-                self.team = Some(Team::new(n_threads)?);
+                self.team = Some(Team::new(n_threads, self.groups.len())?);
             }
             let team = self.team.as_ref().expect("team just made");
             let shared = Shared(self.groups.as_mut_ptr());

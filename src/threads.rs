@@ -95,16 +95,23 @@ pub(crate) fn run_detached<T: Send>(
 /// Persistent workers for work handed out many times a second (a Python law's batch: one
 /// hand-off per control period). A hand-off is a list of parts that the caller and the workers
 /// claim one at a time, so the caller does every part a busy or descheduled worker does not
-/// take (never slower than one thread, on a loaded machine too). Between hand-offs a worker
-/// spins briefly, then yields, then naps, so an idle team costs next to nothing.
+/// take (never slower than one thread, on a loaded machine too). Each thread claims its own
+/// share of the parts first, the same share every hand-off, so a part's data stays in one
+/// core's cache (claimed first-come, the groups wandered between the cores: 40 % slower on
+/// two); then it takes what is left of the others'. Between hand-offs a worker spins briefly,
+/// then yields, then naps, so an idle team costs next to nothing.
 pub(crate) struct Team {
     shared: Arc<TeamShared>,
     handles: Vec<std::thread::JoinHandle<()>>,
 }
 
 struct TeamShared {
-    /// (hand-off number << 32) | the next part to claim
+    /// hand-off number << 32
     ticket: AtomicU64,
+    /// threads in the team (the caller included)
+    size: usize,
+    /// per part, the last hand-off that claimed it
+    claims: Vec<AtomicU64>,
     /// parts in the current hand-off
     parts: AtomicUsize,
     /// parts finished in the current hand-off
@@ -139,36 +146,38 @@ fn wait_until(ready: impl Fn() -> bool, spin: Duration) {
 }
 
 impl TeamShared {
-    /// Claims and runs parts of hand-off `epoch` until none is left.
-    fn work(&self, epoch: u64) {
-        loop {
-            let t = self.ticket.load(Ordering::Acquire);
-            let (e, i) = (t >> 32, (t & 0xffff_ffff) as usize);
-            if e != epoch || i >= self.parts.load(Ordering::Acquire) {
-                return;
+    /// Runs parts of hand-off `epoch` until none is left: thread `me`'s own share first, then
+    /// the others' in turn.
+    fn work(&self, epoch: u64, me: usize) {
+        let parts = self.parts.load(Ordering::Acquire);
+        let share = |i: usize| (i * parts / self.size, (i + 1) * parts / self.size);
+        for r in 0..self.size {
+            let (a, b) = share((me + r) % self.size);
+            for k in a..b {
+                if self.ticket.load(Ordering::Acquire) >> 32 != epoch {
+                    return;
+                }
+                if self.claims[k].fetch_max(epoch, Ordering::AcqRel) >= epoch {
+                    continue;
+                }
+                // SAFETY: part k of this hand-off is claimed and not yet finished, so the
+                // caller is still inside `Team::run`, which keeps the job alive
+                let job: Job<'_> = unsafe { *(self.job.load(Ordering::Acquire) as *const Job<'_>) };
+                // a panic still counts the part finished, so the caller never waits forever
+                let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(k)));
+                self.finished.fetch_add(1, Ordering::AcqRel);
             }
-            if self
-                .ticket
-                .compare_exchange_weak(t, t + 1, Ordering::AcqRel, Ordering::Acquire)
-                .is_err()
-            {
-                continue;
-            }
-            // SAFETY: part i of this hand-off is claimed and not yet finished, so the caller is
-            // still inside `Team::run`, which keeps the job alive
-            let job: Job<'_> = unsafe { *(self.job.load(Ordering::Acquire) as *const Job<'_>) };
-            // a panic still counts the part finished, so the caller never waits forever
-            let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(i)));
-            self.finished.fetch_add(1, Ordering::AcqRel);
         }
     }
 }
 
 impl Team {
-    /// `n` threads in all: the caller and `n - 1` workers.
-    pub(crate) fn new(n: usize) -> PyResult<Self> {
+    /// `n` threads in all: the caller and `n - 1` workers, for hand-offs of up to `max_parts`.
+    pub(crate) fn new(n: usize, max_parts: usize) -> PyResult<Self> {
         let shared = Arc::new(TeamShared {
             ticket: AtomicU64::new(0),
+            size: n.max(1),
+            claims: (0..max_parts).map(|_| AtomicU64::new(0)).collect(),
             parts: AtomicUsize::new(0),
             finished: AtomicUsize::new(0),
             quit: AtomicBool::new(false),
@@ -190,7 +199,7 @@ impl Team {
                             return;
                         }
                         seen = s.ticket.load(Ordering::Acquire) >> 32;
-                        s.work(seen);
+                        s.work(seen, w);
                     }
                 })
                 .map_err(|e| PyValueError::new_err(format!("cannot start a worker thread: {e}")))?;
@@ -208,13 +217,17 @@ impl Team {
     /// are free, and returns when every part is done.
     pub(crate) fn run(&self, parts: usize, job: Job<'_>) {
         let s = &self.shared;
+        assert!(
+            parts <= s.claims.len(),
+            "a hand-off larger than the team was made for"
+        );
         let epoch = (s.ticket.load(Ordering::Acquire) >> 32) + 1;
         s.finished.store(0, Ordering::Relaxed);
         s.parts.store(parts, Ordering::Relaxed);
         s.job
             .store(&job as *const Job<'_> as *mut (), Ordering::Release);
         s.ticket.store(epoch << 32, Ordering::Release);
-        s.work(epoch);
+        s.work(epoch, 0);
         // only parts a worker is in the middle of are left
         wait_until(
             || s.finished.load(Ordering::Acquire) == parts,
