@@ -75,9 +75,7 @@ fn servo_rhs(
     d: Option<f64>,
 ) -> PyResult<(Vec<f64>, f64)> {
     let c = servo_config(numbers, texts, tables)?;
-    let x: [f64; NX] = x.try_into().map_err(|v: Vec<f64>| {
-        PyValueError::new_err(format!("x has {} entries, not {NX}", v.len()))
-    })?;
+    let x = state(x)?;
     let inputs = match (refs, d) {
         (None, None) => None,
         (Some(r), Some(d)) => Some((r, d)),
@@ -87,6 +85,7 @@ fn servo_rhs(
     Ok((dx.to_vec(), u))
 }
 
+/// x as the closed loop's state vector (SERVO_STATES order), or a clear error.
 fn state(x: Vec<f64>) -> PyResult<[f64; NX]> {
     x.try_into().map_err(|v: Vec<f64>| {
         PyValueError::new_err(format!("x has {} entries, not {NX}", v.len()))
