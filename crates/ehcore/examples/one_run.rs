@@ -28,8 +28,14 @@ fn main() {
         "implicit" => cfg.set_str("sim.method", "implicit"),
         "sampled" => cfg.set("sim.control_period", 10.0 * cfg.sim.dt),
         "dob2" => cfg.set("controller.l3", 100.0),
-        "lab" => lab_servo(&mut cfg, 0.0),
-        "lab-dob2" => lab_servo(&mut cfg, 300.0),
+        "lab" => {
+            cfg = ServoConfig::lab_servo();
+            Ok(())
+        }
+        "lab-dob2" => {
+            cfg = ServoConfig::lab_servo();
+            cfg.set("controller.l3", 300.0)
+        }
         other => Err(format!("unknown variant {other}")),
     };
     set.expect("a known variant");
@@ -68,43 +74,4 @@ fn main() {
         "{:.1} ns/step (best of {reps}), rmse_e {rmse:e}",
         best / steps * 1e9
     );
-}
-
-/// The keys of the built-in `lab-servo` scenario (python/ehpy/scenarios/lab-servo.toml) on top
-/// of `paper`, with DOB 2's gain l3.
-fn lab_servo(cfg: &mut ServoConfig, l3: f64) -> Result<(), String> {
-    cfg.set_str("plant.cylinder", "two-chamber")?;
-    cfg.set_str("plant.volume", "varying")?;
-    for (k, v) in [
-        ("sim.control_period", 1e-4),
-        ("sim.delay", 1.0),
-        ("plant.ap", 4.9087e-4),
-        ("plant.aa", 4.9087e-4),
-        ("plant.ab", 2.8981e-4),
-        ("plant.va0", 3.4544e-5),
-        ("plant.vb0", 2.4491e-5),
-        ("plant.vt", 5.9035e-5),
-        ("plant.pt", 0.0),
-        ("plant.cil", 1.65815e-14),
-        ("plant.cel", 1.66e-14),
-        ("plant.valve_wn", 942.5),
-        ("plant.valve_zeta", 0.7),
-        ("plant.u_max", 10.0),
-        ("plant.fc", 60.0),
-        ("plant.fs", 90.0),
-        ("plant.vs", 5e-3),
-        ("plant.v_eps", 1e-4),
-        ("plant.x_min", -0.05),
-        ("plant.x_max", 0.05),
-        ("plant.stop_k", 1e9),
-        ("plant.stop_b", 1e5),
-        ("plant.stop_delta", 1e-4),
-        ("controller.model.ap", 4.9087e-4),
-        ("controller.model.vt", 5.9035e-5),
-        ("controller.l3", l3),
-        ("noise.position_quant", 1.5259e-6),
-    ] {
-        cfg.set(k, v)?;
-    }
-    Ok(())
 }

@@ -289,6 +289,48 @@ pub const SIM_KEYS: &[&str] = &[
 ];
 
 impl ServoConfig {
+    /// The built-in `lab-servo` scenario (its file in the Python package,
+    /// `scenarios/lab-servo.toml`) as keys on `paper`: what the core's own tests and examples
+    /// run as the lab plant.
+    pub fn lab_servo() -> Self {
+        let mut cfg = Self::paper();
+        cfg.set_str("plant.cylinder", "two-chamber")
+            .expect("a lab-servo key");
+        cfg.set_str("plant.volume", "varying")
+            .expect("a lab-servo key");
+        for (k, v) in [
+            ("sim.control_period", 1e-4),
+            ("sim.delay", 1.0),
+            ("plant.ap", 4.9087e-4),
+            ("plant.aa", 4.9087e-4),
+            ("plant.ab", 2.8981e-4),
+            ("plant.va0", 3.4544e-5),
+            ("plant.vb0", 2.4491e-5),
+            ("plant.vt", 5.9035e-5),
+            ("plant.pt", 0.0),
+            ("plant.cil", 1.65815e-14),
+            ("plant.cel", 1.66e-14),
+            ("plant.valve_wn", 942.5),
+            ("plant.valve_zeta", 0.7),
+            ("plant.u_max", 10.0),
+            ("plant.fc", 60.0),
+            ("plant.fs", 90.0),
+            ("plant.vs", 5e-3),
+            ("plant.v_eps", 1e-4),
+            ("plant.x_min", -0.05),
+            ("plant.x_max", 0.05),
+            ("plant.stop_k", 1e9),
+            ("plant.stop_b", 1e5),
+            ("plant.stop_delta", 1e-4),
+            ("controller.model.ap", 4.9087e-4),
+            ("controller.model.vt", 5.9035e-5),
+            ("noise.position_quant", 1.5259e-6),
+        ] {
+            cfg.set(k, v).expect("a lab-servo key");
+        }
+        cfg
+    }
+
     pub fn paper() -> Self {
         Self {
             flow_disturbance: Disturbance {

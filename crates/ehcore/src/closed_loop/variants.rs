@@ -260,35 +260,16 @@ mod tests {
     use crate::closed_loop::layout::SIGNALS;
     use crate::metrics::METRICS;
 
-    /// The built-in `lab-servo` scenario's keys (its file in the Python package) on `paper`.
+    /// The built-in `lab-servo` plant on a short run, with DOB 2's gain, the mass and the
+    /// breakaway force of a lane.
     fn lab_servo(l3: f64, m: f64, fs: f64) -> ServoConfig {
-        let mut cfg = ServoConfig::paper();
-        cfg.set_str("plant.cylinder", "two-chamber").unwrap();
+        let mut cfg = ServoConfig::lab_servo();
         for (k, v) in [
             ("sim.t_end", 0.03),
             ("sim.t_skip", 0.0),
-            ("sim.control_period", 1e-4),
-            ("sim.delay", 1.0),
             ("plant.m", m),
-            ("plant.ap", 4.9087e-4),
-            ("plant.aa", 4.9087e-4),
-            ("plant.ab", 2.8981e-4),
-            ("plant.va0", 3.4544e-5),
-            ("plant.vb0", 2.4491e-5),
-            ("plant.vt", 5.9035e-5),
-            ("plant.valve_wn", 942.5),
-            ("plant.u_max", 10.0),
-            ("plant.fc", 60.0),
             ("plant.fs", fs),
-            ("plant.vs", 5e-3),
-            ("plant.x_min", -0.05),
-            ("plant.x_max", 0.05),
-            ("plant.stop_k", 1e9),
-            ("plant.stop_b", 1e5),
-            ("controller.model.ap", 4.9087e-4),
-            ("controller.model.vt", 5.9035e-5),
             ("controller.l3", l3),
-            ("noise.position_quant", 1.5259e-6),
         ] {
             cfg.set(k, v).unwrap();
         }
