@@ -76,7 +76,7 @@ import ehpy
 
 def test_ctrl_c_stops_long_simulate_within_a_second():
     code = _CHILD_PRELUDE + """
-sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 3000.0, "sim.save_every": 100000})
+sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 30000.0, "sim.save_every": 10000000})
 print("go", flush=True)
 try:
     ehpy.simulate(sc)
@@ -91,7 +91,8 @@ sys.exit(0)
 
 def test_ctrl_c_stops_long_simulate_batch_within_a_second():
     code = _CHILD_PRELUDE + """
-sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 50.0, "sim.save_every": 100000})
+# far longer than the wait on any machine (about 100 s at 8 ns a run-step): the signal ends it
+sc = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 5000.0, "sim.save_every": 10000000})
 m = np.linspace(9.0, 11.0, 64)
 print("go", flush=True)
 try:
@@ -110,7 +111,7 @@ def test_ctrl_c_stops_cli_simulate_with_exit_130():
 import sys
 from ehpy.cli import main
 print("go", flush=True)
-sys.exit(main(["simulate", "paper", "--set", "sim.t_end=3000", "--set", "sim.save_every=100000"]))
+sys.exit(main(["simulate", "paper", "--set", "sim.t_end=30000", "--set", "sim.save_every=10000000"]))
 """
     rc, elapsed, err = _interrupt_after_start(code)
     assert rc == 130, err

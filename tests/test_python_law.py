@@ -225,7 +225,7 @@ def test_a_nan_u_is_status_1_for_that_run():
 
 
 def test_ctrl_c_stops_within_a_second():
-    sc = paper(**{"sim.t_end": 200.0, "sim.save_every": 1000})
+    sc = paper(**{"sim.t_end": 2000.0, "sim.save_every": 100000})
     timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT))
     t0 = time.monotonic()
     timer.start()

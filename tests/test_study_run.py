@@ -89,6 +89,8 @@ def _ehpy_cmd():
     return [str(script)] if script.exists() else [sys.executable, "-m", "ehpy.cli"]
 
 
+# sized so that one chunk takes a quarter second or more on the fastest machines seen (8 ns a
+# run-step), so the signal lands before the study ends
 LONG = """scenario = "paper"
 n = 96
 seed = 11
@@ -97,7 +99,7 @@ controllers = ["backstepping-dob", "backstepping"]
 chunk_size = 16
 
 [set]
-"sim.t_end" = 1.0
+"sim.t_end" = 20.0
 "sim.t_skip" = 0.1
 
 [vary]
