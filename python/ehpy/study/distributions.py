@@ -64,7 +64,7 @@ class Dist:
             cum = np.cumsum(w) / w.sum()
             idx = np.minimum(np.searchsorted(cum, u, side="right"), len(w) - 1)
             return np.asarray(p["values"], dtype=np.float64)[idx]
-        if self.dist == "normal":
+        if self.dist in ("normal", "fit"):  # "fit": the marginal of a joint draw (study.from_fit)
             mean, std = p["mean"], p["std"]
             lo, hi = p.get("low", -math.inf), p.get("high", math.inf)
             if lo == -math.inf and hi == math.inf:
@@ -111,6 +111,11 @@ class Dist:
             vals = ", ".join(f"{v:.6g}" for v in p["values"])
             same = len(set(p["weights"])) == 1
             return f"choice of {{{vals}}}" + ("" if same else f", weights {p['weights']}")
+        if self.dist == "fit":
+            corr = ", ".join(f"{k} {r:+.2f}" for k, r in p["corr"].items())
+            return (f"from {p['file']}: normal mean {p['mean']:.6g}, std {p['std']:.6g}"
+                    + (f", correlation with {corr}" if corr else "")
+                    + f" (drawn jointly, truncated to [{p['low']:.6g}, {p['high']:.6g}])")
         trunc = ""
         if "low" in p or "high" in p:
             trunc = f", truncated to [{p.get('low', -math.inf):.6g}, {p.get('high', math.inf):.6g}]"

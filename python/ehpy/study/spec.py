@@ -104,6 +104,7 @@ class StudySpec:
     laws: dict[str, str] = field(default_factory=dict)   # controller -> law marker (see _law_marker)
     sensitivity: Any = None     # study.sensitivity.Design: its design replaces the sampler
     tune: Any = None            # the raw [tune] table, read by study.tuning
+    from_fit: Any = None        # study.from_fit.FitDraw: [vary] from_fit, drawn jointly
     _hash: str = ""
 
     @property
@@ -160,9 +161,20 @@ class StudySpec:
 
     def samples(self) -> np.ndarray:
         """The (n, d) parameter values, sample by sample."""
-        u = self.unit_samples()
-        cols = [d.ppf(u[:, j]) for j, d in enumerate(self.vary)]
-        return np.column_stack(cols).astype(np.float64) if cols else np.zeros((self.n, 0))
+        return self.values_from_unit(self.unit_samples(), self.seed)
+
+    def values_from_unit(self, u: np.ndarray, seed: int) -> np.ndarray:
+        """(n, d) values of the [vary] keys from (n, d) points of the unit cube: each key by its
+        inverse CDF, the keys of ``from_fit`` jointly (``seed`` fixes the draws that replace
+        those outside the bounds)."""
+        if not self.vary:
+            return np.zeros((len(u), 0))
+        cols = [d.ppf(u[:, j]) if d.dist != "fit" else u[:, j] for j, d in enumerate(self.vary)]
+        out = np.column_stack(cols).astype(np.float64)
+        if self.from_fit is not None:
+            idx = [j for j, d in enumerate(self.vary) if d.dist == "fit"]
+            out[:, idx] = self.from_fit.draw(u[:, idx], seed)
+        return out
 
     def identity(self) -> dict[str, Any]:
         """Everything that decides the numbers (hashed into the manifest)."""
@@ -334,6 +346,7 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
     if not isinstance(vary_raw, dict):
         raise ScenarioError(source, "vary", vary_raw, "must be a table of dotted scenario keys")
     flat = _flatten(vary_raw, "", lambda v: "dist" in v)
+    from_fit_arg = flat.pop("from_fit", None)
     numeric = set(model.batch_keys(sc.resolved))
     listed = [k for k in model.batch_keys(sc.resolved) if k != "noise.seed"]
     vary = []
@@ -350,9 +363,17 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
             raise ScenarioError(source, f'vary."{key}"', spec, 'changes the time grid, so it can only vary '
                                 'with [output] keep = "metrics"')
         vary.append(_parse_dist(source, key, spec, sc))
+    joint = None
+    if from_fit_arg is not None:
+        from .from_fit import load_from_fit
+        if "sensitivity" in raw:
+            raise ScenarioError(source, "vary.from_fit", from_fit_arg, "[sensitivity] needs independent keys, and "
+                                "from_fit draws its keys jointly (correlated); vary them one by one instead")
+        joint = load_from_fit(source, base_dir, from_fit_arg, sc, set(flat) | set(fixed))
+        vary.extend(joint.dists())
     spec_ = StudySpec(source=source, name=name, scenario=sc, scenario_label=label, n=n, seed=seed, sampler=sampler,
                       controllers=list(ctl), vary=vary, fixed=fixed, keep=keep, stride=stride, signals=signals,
-                      envelope=envelope, plots=plots, chunk_size=chunk)
+                      envelope=envelope, plots=plots, chunk_size=chunk, from_fit=joint)
     for c in ctl:
         if model.has_controller and c == "backstepping-dob2":
             l3 = sc.get("controller.l3") or DOB2_L3

@@ -271,9 +271,7 @@ def _samples(study: Any, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(n, d) values of the study's [vary] keys from its sampler at `seed`, and their noise seeds."""
     from . import noise_seeds, sample_unit
     u = sample_unit(study.sampler, n, len(study.vary), seed)
-    cols = [d.ppf(u[:, j]) for j, d in enumerate(study.vary)]
-    values = np.column_stack(cols).astype(np.float64) if cols else np.zeros((n, 0))
-    return values, noise_seeds(seed, np.arange(n))
+    return study.values_from_unit(u, seed), noise_seeds(seed, np.arange(n))
 
 
 def run_candidates(ts: TuneSpec, gains: np.ndarray, values: np.ndarray, seeds: np.ndarray,
