@@ -742,7 +742,7 @@ def cmd_fit(args: Any) -> int:
         res = fit(args.data, sc, keys, threads=args.threads, bounds=bounds, noise=noise, starts=args.starts,
                   global_points=args.global_points, progress=not args.quiet)
     print(f"{res.source}: {len(res.t)} samples, {res.nfev} evaluations, {res.njev} Jacobians (one batch each), "
-          f"{len(res.starts)} start(s)"
+          f"{len(res.starts)} local fit(s)"
           f"{'' if res.success else ' (not converged: ' + res.message + ')'}")
     for k, v in res.estimates.items():
         lo, hi = res.bounds[k]
