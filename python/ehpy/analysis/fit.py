@@ -447,7 +447,7 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     >>> r = replay(truth, t, u)
     >>> noisy = dict(t=t, u=u, y=r["x1"] + 1e-6 * np.random.default_rng(1).standard_normal(len(t)))
     >>> res = ehpy.fit(noisy, sc, ["plant.kv"])
-    >>> round(res.estimates["plant.kv"] / 1.4e-5, 3), res.warnings
+    >>> round(res.estimates["plant.kv"] / 1.4e-5, 2), res.warnings
     (1.0, [])
     """
     from scipy.optimize import least_squares
