@@ -307,11 +307,11 @@ def _bounds_of(p0: dict[str, float], bounds: Mapping[str, Sequence[float]] | Non
             raise ScenarioError("--bounds", k, f"{lo:g}:{hi:g}", f"must have the sign of the start value "
                                 f"{p0[k]:g}")
     out = {}
-    for k, v in p0.items():
+    for k, start in p0.items():
         if k in given:
             lo, hi = (float(x) for x in given[k])
         else:
-            a, b = v / BOUND_FACTOR, v * BOUND_FACTOR
+            a, b = start / BOUND_FACTOR, start * BOUND_FACTOR
             lo, hi = min(a, b), max(a, b)
         out[k] = (lo, hi)
     return out
@@ -342,12 +342,12 @@ def _noise_of(channels: dict[str, np.ndarray], cols: dict[str, np.ndarray],
         assert sa is not None and sb is not None
         given.setdefault("x3", math.hypot(sa, sb))
     out, is_given, notes = {}, {}, []
-    for k, v in channels.items():
+    for k, x in channels.items():
         if k in given:
             out[k], is_given[k] = given[k], True
             continue
-        est = noise_level(v)
-        floor = NOISE_FLOOR * float(np.max(np.abs(v)) or 1.0)
+        est = noise_level(x)
+        floor = NOISE_FLOOR * float(np.max(np.abs(x)) or 1.0)
         if not est > floor:
             notes.append(f"channel {k} shows no noise (estimate {est:.3g}): weighted by {floor:.3g}; give --noise")
             est = floor
