@@ -179,3 +179,20 @@ def test_cli_bounds_noise_warnings_and_strict_json(tmp_path):
                  *bad, "--out", str(tmp_path / "bad"))
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and match in r.stderr, (bad, r.stderr)
     assert not (tmp_path / "bad").exists()
+
+
+def test_pressure_noise_of_a_load_pressure_plant_adds_in_quadrature():
+    # the paper plant's x3 is pa - pb: its noise is the root sum of squares of theirs
+    from ehpy.analysis.fit import replay
+    sc = ehpy.Scenario.builtin("paper").replace(**{"disturbance.offset": 0.0, "disturbance.amplitude": 0.0})
+    t = np.arange(1001) * 1e-4
+    u = 0.2 * np.sin(2 * np.pi * 40 * t)
+    r = replay(sc.replace(**{"plant.kv": 1.4e-5}), t, u)
+    rng = np.random.default_rng(4)
+    d = {"t": t, "u": u, "y": r["x1"] + 1e-6 * rng.standard_normal(len(t)),
+         "pa": 6e6 + r["x3"] / 2 + 3e4 * rng.standard_normal(len(t)),
+         "pb": 6e6 - r["x3"] / 2 + 4e4 * rng.standard_normal(len(t))}
+    res = fit(d, sc, ["plant.kv"], noise={"pa": 3e4, "pb": 4e4})
+    assert res.noise == {"y": pytest.approx(1e-6, rel=0.1), "x3": pytest.approx(5e4, rel=1e-12)}
+    assert res.noise_given == {"y": False, "x3": True}
+    assert abs(res.estimates["plant.kv"] - 1.4e-5) < 4 * res.std_errors["plant.kv"] and res.credible
