@@ -64,7 +64,11 @@ class Dist:
             cum = np.cumsum(w) / w.sum()
             idx = np.minimum(np.searchsorted(cum, u, side="right"), len(w) - 1)
             return np.asarray(p["values"], dtype=np.float64)[idx]
-        if self.dist in ("normal", "fit"):  # "fit": the marginal of a joint draw (study.from_fit)
+        if self.dist == "fit":
+            # a column alone would lose the correlation: the keys of from_fit are drawn together
+            raise ValueError(f"{self.key} comes from a fit and is drawn jointly with its other keys: "
+                             "map the unit cube with StudySpec.values_from_unit")
+        if self.dist == "normal":
             mean, std = p["mean"], p["std"]
             lo, hi = p.get("low", -math.inf), p.get("high", math.inf)
             if lo == -math.inf and hi == math.inf:
