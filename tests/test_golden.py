@@ -13,11 +13,16 @@ import pytest
 from golden_cases import CASES, run_case
 
 HERE = Path(__file__).parent / "golden"
+# cases whose controller has no force observer: rms_dhat_err is empty (NaN) since it stopped
+# reporting the error of an estimate that is never made (docs/metrics.md); the files predate that
+NO_OBSERVER = ("pid", "backstepping_measured")
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_golden(name: str) -> None:
     want = dict(np.load(HERE / f"{name}.npz"))
+    if name in NO_OBSERVER:
+        want["met_rms_dhat_err"] = np.asarray(np.nan)
     got = run_case(name)
     assert sorted(got) == sorted(want), f"{name}: arrays differ: {sorted(set(got) ^ set(want))}"
     for k, w in want.items():

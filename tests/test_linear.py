@@ -198,7 +198,7 @@ def test_margins_are_of_the_loop_broken_at_u(kw):
     sc = paper(**kw)
     cl = linear.linearize(sc, "closed", at=0.3)
     op = cl.ehpy_at
-    lg = linear.to_statespace(linear.loop_gain(sc, op.x3, op.xv, op.u), "L")
+    lg = linear.to_statespace(linear.loop_gain_matrices(sc, op.x3, op.xv, op.u), "L")
     # python-control's own negative feedback of L has the closed loop's poles
     fb = control.feedback(lg, 1)
     assert np.allclose(np.sort_complex(fb.poles()), np.sort_complex(cl.poles()), rtol=1e-6, atol=1e-9)
@@ -236,7 +236,7 @@ def test_measured_response_at_small_amplitude_matches_the_bode_plot(kw):
 
 def test_missing_control_gives_the_install_hint(monkeypatch):
     monkeypatch.setitem(sys.modules, "control", None)
-    with pytest.raises(ehpy.ScenarioError, match=r"pip install ehpy\[control\]"):
+    with pytest.raises(ehpy.ScenarioError, match=r"a dependency of ehpy.*pip install"):
         linear.linearize(paper(), "plant")
 
 

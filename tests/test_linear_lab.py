@@ -154,7 +154,7 @@ def test_delay_is_the_loop_gain_times_z_to_the_minus_j(j, kw):
     sc = ehpy.Scenario.builtin("paper").replace(**{"sim.control_period": 2e-4, **kw})
     cl0 = linear.linearize(sc, "closed", at=0.3)
     op = cl0.ehpy_at
-    l0 = linear.to_statespace(linear.loop_gain(sc, op.x3, op.xv, op.u, op), "L0")
+    l0 = linear.to_statespace(linear.loop_gain_matrices(sc, op.x3, op.xv, op.u, op), "L0")
     zj = control.tf([1.0], [1.0] + [0.0] * j, sc.resolved["sim"]["control_period"])
     want = np.asarray(control.feedback(l0 * zj, 1).poles())
     scj = sc.replace(**{"sim.delay": j})

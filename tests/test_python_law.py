@@ -48,7 +48,7 @@ def test_p_law_equals_the_builtin_pid_alone_and_in_a_batch():
     for s in ("x1", "x2", "x3", "u", "e", "v_hat"):
         np.testing.assert_array_equal(r[s], ref[s])
     for k, v in ref.metrics.items():
-        assert r.metrics[k] == pytest.approx(v, rel=1e-14, abs=0), k
+        assert r.metrics[k] == pytest.approx(v, rel=1e-14, abs=0, nan_ok=True), k
     m = np.linspace(6.0, 14.0, 19)  # 16 runs in lanes and 3 alone
     b0 = ehpy.simulate_batch(sc, {"plant.m": m}, keep="trajectories")
     b1 = ehpy.simulate_batch(sc, {"plant.m": m}, keep="trajectories", controller=P(2000.0))

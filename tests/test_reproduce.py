@@ -39,7 +39,9 @@ def test_report_numbers_match_the_runs(reproduced):
     b = ehpy.simulate(ehpy.Scenario.builtin("paper").replace(**{"controller.kind": "backstepping"}))
     for key, run in (("paper_dob", r), ("paper_bs", b)):
         for m in ("rmse_e", "max_abs_e", "rms_dhat_err"):
-            assert nums["metrics"][key][m] == run.metrics[m]
+            got = nums["metrics"][key][m]
+            # null in numbers.json: an estimate the controller does not make (no DOB: NaN)
+            assert (got is None and np.isnan(run.metrics[m])) or got == run.metrics[m], (key, m)
     row = next(ln for ln in text.splitlines() if ln.startswith("| backstepping + DOB (paper)"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert float(cells[1]) == pytest.approx(r.metrics["rmse_e"], rel=1e-3)

@@ -160,9 +160,9 @@ def test_outputs_summary_and_envelope_against_single_runs(tmp_path):
     s = res.summary
     assert "## Failures" in s and "## Metrics" in s and "Paired" not in s
     assert "| 6 | 0 | 0.0 % |" in s
-    line = next(x for x in s.splitlines() if x.startswith("| final_x_3 |"))
+    line = next(x for x in s.splitlines() if x.startswith("| final_x_3 [m] |"))
     p5, p50, p95 = np.percentile(res.metrics["final_x_3"], (5, 50, 95))
-    assert line == f"| final_x_3 | {p5:.4g} | {p50:.4g} | {p95:.4g} |"
+    assert line == f"| final_x_3 [m] | {p5:.4g} | {p50:.4g} | {p95:.4g} |"
     # the envelope: p1(t) and x_1(t) of the first 4 samples, as single runs give them
     runs = [ehpy.simulate(res.spec.scenario.replace(**{k: float(row[k]) for k in res.spec.keys}))
             for _, row in res.metrics.iloc[:4].iterrows()]

@@ -16,7 +16,7 @@ from .analysis import fit as _fit_module
 from .analysis import frequency, linear
 from .analysis.fit import fit
 from .analysis.frequency import frequency_response
-from .analysis.linear import linearize
+from .analysis.linear import linearize, loop_gain, margins
 from .errors import ScenarioError
 from .result import Result
 from .scenario import Scenario
@@ -31,6 +31,8 @@ __all__ = [
     "fit",
     "frequency_response",
     "linearize",
+    "loop_gain",
+    "margins",
     "montecarlo",
     "sensitivity",
     "simulate",

@@ -55,8 +55,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from .law import law_name
         r.ehpy_law = law_name(law)  # type: ignore[attr-defined]
     print(f"{sc.source}: status {r.status} ({r.status_text}), {len(r.t)} samples")
-    for k, v in r.metrics.items():
-        print(f"  {k:20s} {v:.6g}")
+    for line in metric_lines(r.metrics):
+        print("  " + line)
     if args.out:
         _remove_stale_temporaries(args.out)
         r.save(args.out)
@@ -65,6 +65,27 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         sc.model_impl.plot(r, args.plot, title=sc.source)
         print(f"wrote {args.plot}")
     return EXIT_OK if r.status == OK else not_ok(r.status, r.status_text, r.metrics.get("t_stop"))
+
+
+def metric_lines(metrics: dict[str, float]) -> list[str]:
+    """The metric list: name, value (%.4g) and unit; an estimate's error that the controller has
+    no estimator for (NaN, docs/metrics.md) is left blank and said so."""
+    import math
+
+    from .models.servo import OBSERVER_METRICS
+    from .units import quantity
+    out = []
+    for k, v in metrics.items():
+        q = quantity(k)
+        u = q[0] if q and q[0] != "-" else ""
+        if k == "status":
+            val = str(int(v))
+        elif k in OBSERVER_METRICS and math.isnan(v):
+            val, u = "", "(no observer: not estimated)"
+        else:
+            val = f"{v:.4g}"
+        out.append(f"{k:20s} {val:>11s} {u}".rstrip())
+    return out
 
 
 def not_ok(status: int, text: str, t_stop: float | None) -> int:
@@ -238,7 +259,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
 def _lab_sampled_lines(sc) -> list[str]:  # type: ignore[no-untyped-def]
     """The sampled loop with the lab plant's effects (docs/linear.md), which the guidance's
     check leaves out: the closed loop linearised at t = 0 with the two chambers, the servo
-    valve and the DSP's delay. Needs python-control; said, not enforced."""
+    valve and the DSP's delay; said, not enforced."""
     sim, p = sc.resolved["sim"], sc.resolved["plant"]
     lab = (p["cylinder"] == "two-chamber" or p["valve_wn"] > 0 or p["fc"] > 0 or p["fs"] > 0
            or sim.get("delay", 0) > 0)

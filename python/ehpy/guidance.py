@@ -59,7 +59,9 @@ class Mode:
 
     def describe(self) -> str:
         if self.kind == "oscillatory":
-            return f"{self.name} (ω ≈ {self.magnitude:.0f} rad/s, ζ = {self.damping:.2f})"
+            # a mode's ω is a rate of the model (rad/s, as plant.valve_wn); its Hz beside it
+            return (f"{self.name} (ω ≈ {self.magnitude:.0f} rad/s = {self.magnitude / 6.283185307179586:.4g} Hz, "
+                    f"ζ = {self.damping:.2f})")
         return f"{self.name} (|λ| ≈ {self.magnitude:.0f} 1/s)"
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import inspect
 import math
 import os
 from collections.abc import Mapping
@@ -25,7 +26,7 @@ from .result import BatchResult, Result
 from .scenario import Scenario
 from .status import LAW_ERROR  # status of a run whose law raised (docs/status.md)
 
-__all__ = ["LAW_ERROR", "LAW_MARKER", "LawError", "is_law_spec", "law_name", "load_law", "run_law"]
+__all__ = ["LAW_ERROR", "LAW_MARKER", "LawError", "is_law_spec", "law_name", "load_law", "run_law", "tell_period"]
 
 #: first line of a study run's scenario text that names its Python law
 LAW_MARKER = "# ehpy-law: "
@@ -47,6 +48,23 @@ def law_name(law: Any) -> str:
         return name
     q = getattr(law, "__qualname__", None)
     return q if isinstance(q, str) else type(law).__qualname__
+
+
+def tell_period(law: Any, period: float) -> None:
+    """Sets ``law.control_period`` [s] (docs/laws.md), where the object takes attributes (a
+    function, an ordinary instance); a ``reset`` with a ``control_period`` parameter is also
+    handed it (see :func:`run_law`), for objects that take none."""
+    try:
+        law.control_period = float(period)
+    except (AttributeError, TypeError):
+        pass
+
+
+def _reset_takes_period(reset: Any) -> bool:
+    try:
+        return "control_period" in inspect.signature(reset).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def is_law_spec(text: str) -> bool:
@@ -155,7 +173,7 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     still going gets status 5 and the message in ``invalid``.
     """
     from .models.base import columns
-    from .models.servo import SERVO_METRICS, SERVO_SIGNALS, ServoModel, both_keys
+    from .models.servo import SERVO_METRICS, SERVO_SIGNALS, ServoModel, blank_unobserved, both_keys
 
     if not isinstance(sc.model_impl, ServoModel):
         raise ScenarioError(sc.source, "model", sc.model, "a law written in Python drives a servo scenario"
@@ -167,6 +185,7 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
         raise ScenarioError(sc.source, "sim.control_period", cp,
                             "a law written in Python runs at the control period: set it > 0 (a multiple of sim.dt)")
     name = name or law_name(law)
+    tell_period(law, cp)
     numbers, texts, tables = sc.core_args()
     core: dict[str, np.ndarray] = {}
     for k, v in overrides.items():
@@ -191,7 +210,10 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     reset = getattr(law, "reset", None)
     if callable(reset):
         try:
-            reset(n)
+            if _reset_takes_period(reset):
+                reset(n, control_period=cp)
+            else:
+                reset(n)
         except KeyboardInterrupt:
             raise
         except Exception as e:  # as a law that raised at its first sample
@@ -239,6 +261,7 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     if failure is not None:
         st.stop(LAW_ERROR)
     res = st.finish()
+    res["metrics"] = blank_unobserved(sc.resolved, res["metrics"])
     law_signals: dict[str, np.ndarray] = {}
     if extra_t:
         law_signals["t"] = np.asarray(extra_t)

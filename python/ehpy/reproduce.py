@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -83,6 +84,16 @@ def _fmt(v: float) -> str:
     return f"{v:.3e}"
 
 
+def _blank(v: float) -> str:
+    """A metric to 4 digits, blank for NaN (an estimate the controller does not make)."""
+    return "" if math.isnan(v) else f"{v:.4g}"
+
+
+def _json_metrics(m: dict[str, float]) -> dict[str, float | None]:
+    """Metrics for numbers.json: NaN (an estimate not made) as null, which strict JSON reads."""
+    return {k: (None if math.isnan(v) else v) for k, v in m.items()}
+
+
 def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, str], bc: dict[str, Any],
                  numbers: dict[str, Any], elapsed: float) -> str:
     rep = bc["report"]
@@ -94,7 +105,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
       f"Tracking metrics are over t >= {T_SKIP} s (after the start-up transient), rk4 at dt = 1e-5 s.\n")
     w("## The paper's claim: tracking with and without the disturbance observer\n")
     w(f"![tracking]({figs['tracking']})\n")
-    w("| run | rmse e [m] | max abs e [m] | mean abs e [m] | std abs e [m] | rms u | total variation u | rms v_hat err [m/s] | rms d_hat err [N] |")
+    w("| run | rmse e [m] | max abs e [m] | mean abs e [m] | std abs e [m] | rms u [V] | total variation u [V] | rms v_hat err [m/s] | rms d_hat err [N] |")
     w("|---|---|---|---|---|---|---|---|---|")
     label = {"paper_dob": "backstepping + DOB (paper)", "paper_bs": "backstepping, no DOB",
              "paper_pid": "PID", "paper_dob_measured_v": "backstepping + DOB, measured velocity",
@@ -103,7 +114,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
         m = R[k].metrics
         w(f"| {label[k]} | {_fmt(m['rmse_e'])} | {_fmt(m['max_abs_e'])} | {_fmt(m['mean_abs_e'])} | "
           f"{_fmt(m['std_abs_e'])} | {m['rms_u']:.4g} | {m['tv_u']:.4g} | {_fmt(m['rms_vhat_err'])} | "
-          f"{m['rms_dhat_err']:.4g} |")
+          f"{_blank(m['rms_dhat_err'])} |")
     w("")
     w(f"With the DOB the largest tracking error after the transient is {_fmt(a['max_abs_e'])} m against "
       f"{_fmt(b['max_abs_e'])} m without: **{numbers['dob_improvement_max']:.0f} times smaller** "
@@ -236,8 +247,8 @@ def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = Tru
             entry["steady_max_abs_e"] = analysis.window_metrics(steady, *WINDOW)["max_abs_e"]
         pump[key] = entry
     numbers: dict[str, Any] = {
-        "metrics": {k: r.metrics for k, r in R.items() if S[k].model_impl.has_controller},
-        "lab_servo": {k: R[k].metrics for k in R if k.startswith("lab_")},
+        "metrics": {k: _json_metrics(r.metrics) for k, r in R.items() if S[k].model_impl.has_controller},
+        "lab_servo": {k: _json_metrics(R[k].metrics) for k in R if k.startswith("lab_")},
         "dob_improvement_max": R["paper_bs"].metrics["max_abs_e"] / a.metrics["max_abs_e"],
         "dob_improvement_rmse": R["paper_bs"].metrics["rmse_e"] / a.metrics["rmse_e"],
         "gamma": rep.gamma, "condition_holds": rep.holds, "ddmax": rep.ddmax, "theta": rep.theta,

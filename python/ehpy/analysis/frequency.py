@@ -26,6 +26,8 @@ from ..scenario import Scenario
 #: Default frequencies [Hz]: 40 from 1 Hz to 300 Hz (below half the sampling rate of a law).
 DEFAULT_RANGE = (1.0, 300.0)
 DEFAULT_N = 40
+#: Frequencies the linear model is drawn at (log-spaced over the measured range).
+DENSE_N = 400
 
 
 @dataclass
@@ -33,7 +35,9 @@ class FrequencyResponse:
     """Measured (``gain``, ``phase``: shape (amplitudes, frequencies)) and linear (``gain_linear``,
     ``phase_linear``: (frequencies,)) response of y to yd; gains as ratios, phases in degrees.
     ``distortion`` is the rms of what the sine fit leaves, over the fitted amplitude; ``status``
-    the runs' status (a failed run has NaN gain)."""
+    the runs' status (a failed run has NaN gain). ``freqs_dense``, ``gain_dense``,
+    ``phase_dense``: the linear model on :data:`DENSE_N` log-spaced frequencies over the
+    measured range, for the figure."""
 
     freqs: np.ndarray
     amplitudes: np.ndarray
@@ -47,6 +51,9 @@ class FrequencyResponse:
     t_end: float
     at: float
     notes: list[str] = field(default_factory=list)
+    freqs_dense: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    gain_dense: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    phase_dense: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def rows(self) -> list[dict[str, float]]:
         out = []
@@ -82,29 +89,18 @@ class FrequencyResponse:
         atomic_write(p2, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1, allow_nan=True)), ".json")
         return [p1, p2]
 
+    def figure(self, title: str = "") -> Any:
+        """The Bode figure (a matplotlib Figure): the linear model as a dense line, each
+        amplitude's measured points as markers, runs with a status not 0 marked in red."""
+        from ..plots.bode import frequency_response_figure
+        return frequency_response_figure(self, title)
+
     def plot(self, path: str | os.PathLike[str], title: str = "") -> None:
-        """Bode plot: the linear model as a line, each amplitude's measured points as markers."""
-        import matplotlib
-        matplotlib.use("Agg")
+        """Writes :meth:`figure` as a .png."""
         import matplotlib.pyplot as plt
 
         from ..result import atomic_write
-        fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
-        ax1.semilogx(self.freqs, 20 * np.log10(self.gain_linear), "k-", label="linearised")
-        ax2.semilogx(self.freqs, self.phase_linear, "k-")
-        for i, a in enumerate(self.amplitudes):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ax1.semilogx(self.freqs, 20 * np.log10(self.gain[i]), "o", ms=4, label=f"measured, amplitude {a:g} m")
-            ax2.semilogx(self.freqs, self.phase[i], "o", ms=4)
-        ax1.set_ylabel("|y / yd| [dB]")
-        ax2.set_ylabel("phase [deg]")
-        ax2.set_xlabel("frequency [Hz]")
-        for ax in (ax1, ax2):
-            ax.grid(True, which="both", alpha=0.3)
-        ax1.legend(fontsize=8)
-        if title:
-            ax1.set_title(title)
-        fig.tight_layout()
+        fig = self.figure(title)
         atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
         plt.close(fig)
 
@@ -126,7 +122,8 @@ def _positive(name: str, values: Sequence[float]) -> np.ndarray:
 
 def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[float] | None = None,
                        amplitudes: Sequence[float] | None = None, *, periods: int = 3,
-                       t_settle: float | None = None, threads: int | None = None) -> FrequencyResponse:
+                       t_settle: float | None = None, threads: int | None = None,
+                       controller: Any = None) -> FrequencyResponse:
     """Measure the nonlinear closed loop's response of y to a sine reference.
 
     One run per frequency and amplitude, all in one batch, beside the linearised loop's response.
@@ -153,6 +150,9 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
         (between 0.02 s and 1 s).
     threads : int, optional
         Threads for the batch (default: all cores).
+    controller : callable, optional
+        A law written in Python (docs/laws.md) in place of the scenario's: the batch runs it
+        (it reads (N,) arrays) and the linear model is :func:`ehpy.linearize`'s with it.
 
     Returns
     -------
@@ -180,7 +180,7 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
     require_control()
     sc = _as_scenario(sc)
     _check_servo(sc)
-    if sc.resolved["controller"]["kind"] == "none":
+    if sc.resolved["controller"]["kind"] == "none" and controller is None:
         raise ScenarioError(sc.source, "controller.kind", "none", "a frequency response needs a law to close the loop")
     if not (isinstance(periods, int) and periods >= 2):
         raise ScenarioError("--periods", "periods", periods, "must be an integer >= 2")
@@ -207,7 +207,7 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
     notes: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", LinearizationWarning)
-        cl0 = linearize(base, "closed", 0.0)
+        cl0 = linearize(base, "closed", 0.0, controller=controller)
         if t_settle is None:
             poles = np.asarray(cl0.poles())
             rates = -np.log(np.abs(poles)) / cl0.dt if cl0.dt else -poles.real
@@ -219,13 +219,13 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
         t_end = math.ceil(t_end / dt) * dt
         # the model at the settled operating point of the smallest amplitude
         at = min(t_settle, t_end)
-        cl = linearize(base.replace(**{"sim.t_end": t_end}), "closed", at)
+        cl = linearize(base.replace(**{"sim.t_end": t_end}), "closed", at, controller=controller)
     notes.extend({str(c.message) for c in caught})
     save_every = max(1, int(1.0 / (25.0 * float(f.max()) * dt)))
     run = base.replace(**{"sim.t_end": t_end, "sim.save_every": save_every, "sim.force": True})
     ff, aa = np.meshgrid(f, amps)
     b = simulate_batch(run, {"reference.frequency": ff.ravel(), "reference.amplitude": aa.ravel()},
-                       keep="trajectories", threads=threads)
+                       keep="trajectories", threads=threads, controller=controller)
     t = np.asarray(b.t)
     y, yd = b["x1"], b["yd"]
     n = ff.size
@@ -252,9 +252,24 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
     ph_lin = np.degrees(np.unwrap(np.angle(hl)))
     phase = phase + 360.0 * np.round((ph_lin[None, :] - phase) / 360.0)
     if np.any((status != 0) & (status != 2)):
-        notes.append(f"{int(np.sum((status != 0) & (status != 2)))} run(s) failed (status 1 or 3): their gain is NaN")
+        notes.append(f"{int(np.sum((status != 0) & (status != 2)))} run(s) failed (status 1, 3 or 5): their gain is NaN")
+    fd = _dense(f, period)
+    hd = tracking_response(cl, 2 * math.pi * fd)
+    ph_d = np.degrees(np.unwrap(np.angle(hd)))
+    # on the branch of the phases at the measured frequencies
+    ph_d += 360.0 * np.round((np.interp(f[0], fd, ph_d) - ph_lin[0]) / -360.0)
     return FrequencyResponse(f, amps, gain, phase, dist, status, np.abs(hl), ph_lin, float(t_settle), float(t_end),
-                             float(at), notes)
+                             float(at), notes, fd, np.abs(hd), ph_d)
+
+
+def _dense(f: np.ndarray, period: float) -> np.ndarray:
+    """:data:`DENSE_N` log-spaced frequencies over the measured range (a little beyond, below Nyquist)."""
+    lo, hi = float(f.min()) / 1.2, float(f.max()) * 1.2
+    if period > 0:
+        hi = min(hi, 0.499 / period)
+    if hi <= lo:
+        hi = lo * 1.01
+    return np.logspace(math.log10(lo), math.log10(hi), DENSE_N)
 
 
 def _floats(text: str, name: str) -> list[float]:

@@ -12,6 +12,7 @@ differentiated. Both are evaluated at the operating point the run reaches at tim
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import warnings
@@ -24,7 +25,8 @@ from .. import _core
 from ..errors import ScenarioError
 from ..scenario import Scenario
 
-INSTALL_HINT = "linear analysis needs python-control: pip install ehpy[control]"
+INSTALL_HINT = ("linear analysis needs python-control, a dependency of ehpy: reinstall ehpy "
+                "(pip install ehpy) or pip install \"control>=0.10\"")
 
 #: Inputs of the closed loop: the reference, its first three derivatives (the law uses them all)
 #: and the load force d [N].
@@ -62,7 +64,8 @@ class LinearizationWarning(UserWarning):
 
 
 def require_control() -> Any:
-    """The ``control`` module, or a :class:`ScenarioError` saying how to install it."""
+    """The ``control`` module (a dependency), or a :class:`ScenarioError` saying how to install
+    it where an environment lacks it."""
     try:
         import control
     except ImportError:
@@ -111,9 +114,10 @@ def _core_state(sc: Scenario, sig: dict[str, float]) -> tuple[float, ...]:
     return tuple(float(v) for v in x)
 
 
-def operating_point(sc: Scenario, at: float = 0.0) -> OperatingPoint:
-    """Runs the scenario to ``at`` (rounded to the step grid) and reads x3, xv and u there;
-    ``at = 0`` is the initial state with u at its value there."""
+def operating_point(sc: Scenario, at: float = 0.0, controller: Any = None) -> OperatingPoint:
+    """Runs the scenario (with ``controller``, a Python law, in place of its own) to ``at``
+    (rounded to the step grid) and reads x3, xv and u there; ``at = 0`` is the initial state
+    with u at its value there."""
     sim = sc.resolved["sim"]
     dt, t_end = sim["dt"], sim["t_end"]
     if not (isinstance(at, (int, float)) and math.isfinite(at) and 0.0 <= at <= t_end):
@@ -121,7 +125,7 @@ def operating_point(sc: Scenario, at: float = 0.0) -> OperatingPoint:
     n = max(1, round(at / dt))
     run = sc.replace(**{"sim.t_end": n * dt, "sim.save_every": n, "sim.t_skip": 0.0})
     from ..simulate import simulate
-    r = simulate(run, force=True)
+    r = simulate(run, force=True, controller=controller)
     i = 0 if at == 0.0 else len(r.t) - 1
     if r.status == 1:
         raise ScenarioError(sc.source, "at", at, f"the run stopped (non-finite state) at t = {r.t[-1]:.4g} s, "
@@ -415,6 +419,7 @@ class LawModel:
     go: np.ndarray
     gr: np.ndarray
     obs: list[str]
+    meas: tuple[str, ...] = MEAS  # the rows of cm: what the law reads (a Python law may read more)
 
 
 def _observer_names(sc: Scenario) -> list[str]:
@@ -517,12 +522,13 @@ def _augmented(sc: Scenario, lm: LawModel) -> _Augmented:
     e = expm(aug * period)
     phi, gu, gd = e[:npl, :npl], e[:npl, npl], e[:npl, npl + 1]
     j = int(sc.resolved["sim"]["delay"])
+    nch = lm.cm.shape[0]
     # only the channels the law reads are delayed
-    used = [i for i in range(3) if np.any(lm.km[i] != 0) or np.any(lm.gm[:, i] != 0)] if j else []
+    used = [i for i in range(nch) if np.any(lm.km[i] != 0) or np.any(lm.gm[:, i] != 0)] if j else []
     nw = len(used)
     n = npl + no + j * nw
     # what the law reads at a sample: S·z
-    sel = np.zeros((3, n))
+    sel = np.zeros((nch, n))
     if j == 0:
         sel[:, :npl] = lm.cm
     else:
@@ -543,7 +549,7 @@ def _augmented(sc: Scenario, lm: LawModel) -> _Augmented:
     br[npl:npl + no] = period * lm.gr
     k = lm.km @ sel
     k[npl:npl + no] += lm.ko
-    delayed = [f"{MEAS[i]}_d{d}" for d in range(1, j + 1) for i in used]
+    delayed = [f"{lm.meas[i]}_d{d}" for d in range(1, j + 1) for i in used]
     return _Augmented(a, bu, br, bd, k, lm.kr, lm.plant.states + lm.obs + delayed, period)
 
 
@@ -553,7 +559,12 @@ def closed_matrices(sc: Scenario, x3: float, xv: float, u: float, op: OperatingP
     period (plant held by ZOH, law at the samples, observers by explicit Euler at the period,
     as the core runs them, and the DSP's delay of ``sim.delay`` periods). Inputs
     :data:`CLOSED_INPUTS`, outputs :data:`CLOSED_OUTPUTS`."""
-    z = _augmented(sc, law_model(sc, x3, xv, u, op))
+    return closed_from(sc, law_model(sc, x3, xv, u, op))
+
+
+def closed_from(sc: Scenario, lm: LawModel) -> Matrices:
+    """The closed loop of :func:`closed_matrices` from the loop in measurement form ``lm``."""
+    z = _augmented(sc, lm)
     n = len(z.states)
     a = z.a + np.outer(z.bu, z.k)
     b = np.zeros((n, 5))
@@ -567,10 +578,15 @@ def closed_matrices(sc: Scenario, x3: float, xv: float, u: float, op: OperatingP
     return Matrices(a, b, c, dmat, z.states, list(CLOSED_INPUTS), list(CLOSED_OUTPUTS), z.dt)
 
 
-def loop_gain(sc: Scenario, x3: float, xv: float, u: float, op: OperatingPoint | None = None) -> Matrices:
+def loop_gain_matrices(sc: Scenario, x3: float, xv: float, u: float, op: OperatingPoint | None = None) -> Matrices:
     """The loop broken at the plant input: the SISO L from an injected u to the law's u, with
     the sign for negative feedback (closed loop = L / (1 + L) at the break), for margins."""
-    z = _augmented(sc, law_model(sc, x3, xv, u, op))
+    return loop_gain_from(sc, law_model(sc, x3, xv, u, op))
+
+
+def loop_gain_from(sc: Scenario, lm: LawModel) -> Matrices:
+    """:func:`loop_gain_matrices` from the loop in measurement form ``lm``."""
+    z = _augmented(sc, lm)
     return Matrices(z.a, z.bu[:, None], -z.k[None, :], np.zeros((1, 1)), z.states, ["u_in"], ["u_law"], z.dt)
 
 
@@ -580,7 +596,152 @@ def to_statespace(m: Matrices, name: str) -> Any:
                       states=m.states, name=name)
 
 
-def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: float = 0.0) -> Any:
+class HeldLaw:
+    """A Python law run to the operating point: it keeps the law's ``state`` as it was before
+    the last call at or before ``t_hold``, the state the law is then held at."""
+
+    def __init__(self, law: Any, t_hold: float = math.inf):
+        from ..law import law_name
+        if not callable(law):
+            raise TypeError(f"controller must be callable (a function or an object with __call__), "
+                            f"got {type(law).__name__}")
+        self.law = law
+        self.ehpy_name = law_name(law)
+        self.t_hold = t_hold
+        self.t: float | None = None
+        self.state: dict[str, Any] = {}
+        self.reads: set[str] = set()  # what u depends on at the operating point
+
+    @property
+    def control_period(self) -> float:
+        return float(getattr(self.law, "control_period", math.nan))
+
+    @control_period.setter
+    def control_period(self, period: float) -> None:
+        from ..law import tell_period
+        tell_period(self.law, period)
+        self._period = period
+
+    def reset(self, n_runs: int) -> None:
+        from ..law import _reset_takes_period
+        reset = getattr(self.law, "reset", None)
+        if callable(reset):
+            if _reset_takes_period(reset):
+                reset(n_runs, control_period=self._period)
+            else:
+                reset(n_runs)
+
+    def __call__(self, t: float, meas: Any, ref: Any, state: dict[str, Any]) -> Any:
+        if t <= self.t_hold + 1e-12:
+            self.t, self.state = t, copy.deepcopy(state)
+        return self.law(t, meas, ref, state)
+
+    def u(self, meas: dict[str, float], ref: dict[str, float]) -> float:
+        """The law's u at the held time and state."""
+        from ..law import _split
+        out = self.law(self.t, dict(meas), dict(ref), copy.deepcopy(self.state))
+        u, _ = _split(out, self.ehpy_name, float(self.t or 0.0))
+        return float(np.asarray(u, dtype=float))
+
+
+def _plant_parts(sc: Scenario, op: OperatingPoint) -> tuple[Matrices, np.ndarray, np.ndarray]:
+    """The plant (u held), ∂f/∂d and the map to :data:`MEAS` at ``op`` (see :func:`plant_fd`)."""
+    if lab_plant(sc):
+        return plant_fd(sc, op)
+    plant = plant_matrices(sc, op.x3, op.xv, op.u, op)
+    npl = plant.a.shape[0]
+    bd = np.zeros((npl, 1))
+    bd[1, 0] = -1.0 / sc.resolved["plant"]["m"]
+    cm = np.zeros((3, npl))
+    cm[0, 0], cm[1, 2], cm[2, 1] = 1.0, 1.0, 1.0
+    return plant, bd, cm
+
+
+def python_law_model(sc: Scenario, op: OperatingPoint, held: HeldLaw) -> LawModel:
+    """The loop with a Python law in measurement form (:class:`LawModel`): the law's u is
+    differentiated by central differences (relative step 1e-6) in what it reads (``meas``, see
+    docs/laws.md) and in the reference, at the held time and state; the core's estimators stay
+    as they are (DOB 1's ``d_hat`` = p − l0·m·v with its state p)."""
+    ctl, p = sc.resolved["controller"], sc.resolved["plant"]
+    if ctl["kind"] == "backstepping-dob" and ctl["l3"] > 0:
+        raise ScenarioError(sc.source, "controller.l3", ctl["l3"], "DOB 2 is driven by the law's own u: a loop "
+                            "with a Python law is linearised with controller.l3 = 0 only")
+    if _saturated(sc, op.u):
+        raise ScenarioError(sc.source, "at", "", f"u = {op.u:.4g} is at its limit plant.u_max there: the loop is "
+                            "open at this point; linearise at another time")
+    plant, bd, cm = _plant_parts(sc, op)
+    states = plant.states
+    n = len(states)
+    x = np.array(op.state)
+    dob = ctl["kind"] == "backstepping-dob"
+    obs = ["p"] if dob else []
+    lmv = ctl["l0"] * ctl["model"]["m"]  # d_hat = p − l0·m·v
+    vel = "v" if ctl["velocity"] == "measured" else "v_hat"
+    chan = {"y": 0, "x3": 1, vel: 2}  # what the law reads, as rows of cm
+    rows = [cm[0], cm[1], cm[2]]
+    names = list(MEAS)
+    meas0 = {"y": op.x1, "x3": op.x3, "ps": p["ps"], vel: op.x2}
+    extra = (["xv"] if "xv" in states else []) + (["pa", "pb"] if p["cylinder"] == "two-chamber" else [])
+    for name in extra:
+        e = np.zeros(n)
+        e[states.index(name)] = 1.0
+        chan[name] = len(rows)
+        rows.append(e)
+        names.append(name)
+        meas0[name] = float(x[_IX["x3" if name == "pa" else name]])
+    if dob:
+        meas0["d_hat"] = float(x[_IX["p"]] - lmv * op.x2)
+    fsc = _fd_scenario(sc, op)
+    _, _, r0 = _core.servo_law(*fsc.core_args(), op.t, list(x), (op.x1, op.x3, op.x2))
+    keys = list(meas0)
+    scale = {"y": 1e-2, "x3": p["ps"], "ps": p["ps"], vel: 1e-2, "xv": p["kv"], "pa": p["ps"], "pb": p["ps"],
+             "d_hat": 1e3}
+    z0 = np.array([meas0[k] for k in keys] + list(r0))
+    steps = 1e-6 * np.maximum(np.abs(z0), [scale[k] for k in keys] + [1e-2, 1e-1, 1.0, 10.0])
+    refs = ("yd", "yd_dot", "yd_ddot", "yd_dddot")
+
+    def g(z: np.ndarray) -> np.ndarray:
+        return np.array([held.u(dict(zip(keys, z[:len(keys)])), dict(zip(refs, z[len(keys):])))])
+
+    grad = _jacobian(g, z0, steps)[0]
+    held.reads = {k for k, gk in zip(keys, grad) if gk != 0}
+    km, ko = np.zeros(len(rows)), np.zeros(len(obs))
+    for k, gk in zip(keys, grad[:len(keys)]):
+        if k in chan:
+            km[chan[k]] += gk
+        elif k == "d_hat":  # through DOB 1's state and the velocity it reads
+            ko[0] += gk
+            km[2] -= lmv * gk
+    kr = grad[len(keys):]
+    gm, go, gr = np.zeros((len(obs), len(rows))), np.zeros((len(obs), len(obs))), np.zeros((len(obs), 4))
+    if dob:
+        bgm, bgo, bgr = law_fd(sc, op)[3:]
+        gm[:, :3], go[:], gr[:] = bgm[:1], bgo[:1, :1], bgr[:1]
+    return LawModel(plant, bd, np.array(rows), km, ko, kr, gm, go, gr, obs, tuple(names))
+
+
+def _held_notes(held: HeldLaw) -> list[str]:
+    if not held.state:
+        return []
+    return [(f"the Python law's state ({', '.join(map(str, held.state))}) is held at its value at "
+             f"t = {held.t:.6g} s: the law is linearised as a memoryless map, its own dynamics are not in the model")]
+
+
+def _law_point(sc: Scenario, at: float, controller: Any) -> tuple[OperatingPoint, HeldLaw | None]:
+    if controller is None:
+        return operating_point(sc, at), None
+    dt = sc.resolved["sim"]["dt"]
+    held = HeldLaw(controller, max(1, round(at / dt)) * dt if at > 0 else 0.0)
+    return operating_point(sc, at, controller=held), held
+
+
+def _closed(sc: Scenario, op: OperatingPoint, held: HeldLaw | None, loop_gain: bool = False) -> Matrices:
+    lm = python_law_model(sc, op, held) if held is not None else law_model(sc, op.x3, op.xv, op.u, op)
+    return loop_gain_from(sc, lm) if loop_gain else closed_from(sc, lm)
+
+
+def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: float = 0.0, *,
+              controller: Any = None) -> Any:
     """Linearise the servo around its own trajectory at time ``at``.
 
     The result is a python-control ``StateSpace`` with named inputs, outputs and states.
@@ -601,6 +762,11 @@ def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: fl
     at : float
         Time [s] of the operating point: the run is simulated to ``at`` and linearised at the
         load pressure, spool opening and u it has there (0: the initial state).
+    controller : callable, optional
+        A law written in Python (docs/laws.md) in place of the scenario's: the run to ``at``
+        is the law's, and for ``loop="closed"`` its u is differentiated (central differences)
+        in what it reads and the reference there. A law that keeps ``state`` is held at its
+        state there (its own dynamics are not in the model; said in ``ehpy_notes``).
 
     Returns
     -------
@@ -613,7 +779,8 @@ def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: fl
     ------
     ScenarioError
         Not a servo scenario, an unknown ``loop``, ``at`` outside the run, no law to close
-        (``controller.kind = "none"``), u at its limit at ``at``, or python-control missing.
+        (``controller.kind = "none"`` and no ``controller``), u at its limit at ``at``; with
+        ``controller``, a control period of 0 or ``controller.l3 > 0``.
 
     Examples
     --------
@@ -631,25 +798,208 @@ def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: fl
     _check_servo(sc)
     if loop not in ("plant", "closed"):
         raise ScenarioError(sc.source, "loop", loop, "must be \"plant\" or \"closed\"")
-    op = operating_point(sc, at)
-    notes: list[str] = []
+    op, held = _law_point(sc, at, controller)
     if loop == "plant":
         sys = to_statespace(plant_matrices(sc, op.x3, op.xv, op.u, op), "plant")
+        notes = [n for n in [_not_linearised(sc, op)] if n]
+        if _saturated(sc, op.u):
+            notes.append(f"u = {op.u:.4g} is at its limit there: the input has no effect (B = 0)")
     else:
-        ctl = sc.resolved["controller"]
-        if ctl["kind"] in ("backstepping-dob", "backstepping") and ctl["velocity"] == "levant":
-            notes.append(LEVANT_NOTE)
-            warnings.warn(LEVANT_NOTE, LinearizationWarning, stacklevel=2)
-        sys = to_statespace(closed_matrices(sc, op.x3, op.xv, op.u, op), "closed")
-    lab = _not_linearised(sc, op)
-    if lab:
-        notes.append(lab)
-        warnings.warn(lab, LinearizationWarning, stacklevel=2)
-    if _saturated(sc, op.u) and loop == "plant":
-        notes.append(f"u = {op.u:.4g} is at its limit there: the input has no effect (B = 0)")
+        sys, notes = _closed_system(sc, op, held)
+    for note in notes:
+        if not note.startswith("u = "):
+            warnings.warn(note, LinearizationWarning, stacklevel=2)
     sys.ehpy_at = op
     sys.ehpy_notes = notes
     return sys
+
+
+def _closed_system(sc: Scenario, op: OperatingPoint, held: HeldLaw | None,
+                   loop_gain: bool = False) -> tuple[Any, list[str]]:
+    """The closed loop (or its loop gain) as a StateSpace, with the notes on what it assumes."""
+    ctl = sc.resolved["controller"]
+    notes = []
+    if held is None:
+        loop_parts_checks(sc, op.u)
+    sys = to_statespace(_closed(sc, op, held, loop_gain), "loop" if loop_gain else "closed")
+    # Levant's v_hat as x2 where the law reads it (a Python law: v_hat, or d_hat, which DOB 1 forms with it)
+    reads = held.reads if held is not None else ({"v_hat"} if ctl["kind"] != "pid" else set())
+    if ctl["velocity"] == "levant" and reads & {"v_hat", "d_hat"}:
+        notes.insert(0, LEVANT_NOTE)
+    if held is not None:
+        notes += _held_notes(held)
+    lab = _not_linearised(sc, op)
+    if lab:
+        notes.append(lab)
+    return sys, notes
+
+
+def loop_gain(sc: Scenario | str | os.PathLike[str], at: float = 0.0, *, controller: Any = None) -> Any:
+    """The loop broken at the plant input, linearised at time ``at``: L from an injected u to
+    the law's u.
+
+    The sign is that of negative feedback: the closed loop is L / (1 + L) at the break, so
+    python-control's ``stability_margins(L)`` are the loop's gain and phase margins.
+
+    Parameters
+    ----------
+    sc : Scenario, str or path
+        A servo scenario with a law (see :func:`linearize`).
+    at : float
+        Time [s] of the operating point (see :func:`linearize`).
+    controller : callable, optional
+        A law written in Python in place of the scenario's (see :func:`linearize`).
+
+    Returns
+    -------
+    control.StateSpace
+        SISO, input ``u_in``, output ``u_law``; discrete-time at ``sim.control_period`` for a
+        sampled law; with ``ehpy_at`` and ``ehpy_notes`` as :func:`linearize`'s.
+
+    Raises
+    ------
+    ScenarioError
+        As :func:`linearize` with ``loop="closed"``.
+
+    See Also
+    --------
+    margins : Its gain and phase margins and crossover frequencies.
+
+    Examples
+    --------
+    >>> import ehpy, control
+    >>> sc = ehpy.Scenario.builtin("paper").replace(**{"controller.velocity": "measured"})
+    >>> lg = ehpy.loop_gain(sc, at=0.5)
+    >>> lg.input_labels, lg.output_labels
+    (['u_in'], ['u_law'])
+    """
+    require_control()
+    sc = _as_scenario(sc)
+    _check_servo(sc)
+    op, held = _law_point(sc, at, controller)
+    lg, notes = _closed_system(sc, op, held, loop_gain=True)
+    for note in notes:
+        warnings.warn(note, LinearizationWarning, stacklevel=2)
+    lg.ehpy_at = op
+    lg.ehpy_notes = notes
+    return lg
+
+
+@dataclass
+class Margins:
+    """The loop gain and python-control's ``stability_margins`` of it: gain margin (a ratio;
+    ``gain_margin_db`` in dB), phase margin [deg], stability margin (the least distance of L
+    to −1) and their crossover frequencies in rad/s (python-control's unit), also in Hz
+    (``f_phase_crossover``, ``f_gain_crossover``)."""
+
+    loop: Any
+    gain_margin: float
+    phase_margin: float
+    stability_margin: float
+    w_phase_crossover: float
+    w_gain_crossover: float
+    w_stability: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def gain_margin_db(self) -> float:
+        return 20 * math.log10(self.gain_margin) if self.gain_margin > 0 and math.isfinite(self.gain_margin) \
+            else (math.inf if not math.isfinite(self.gain_margin) else -math.inf)
+
+    @property
+    def f_phase_crossover(self) -> float:
+        """Where the phase is −180°, [Hz] (the gain margin's frequency)."""
+        return self.w_phase_crossover / (2 * math.pi)
+
+    @property
+    def f_gain_crossover(self) -> float:
+        """Where |L| = 1, [Hz] (the phase margin's frequency)."""
+        return self.w_gain_crossover / (2 * math.pi)
+
+
+def margins(sc: Scenario | str | os.PathLike[str], at: float = 0.0, *, controller: Any = None) -> Margins:
+    """Gain and phase margins of the loop broken at the plant input, linearised at ``at``.
+
+    python-control's ``stability_margins`` of :func:`loop_gain`, with the loop gain itself.
+
+    Parameters
+    ----------
+    sc : Scenario, str or path
+        A servo scenario with a law (see :func:`linearize`).
+    at : float
+        Time [s] of the operating point.
+    controller : callable, optional
+        A law written in Python in place of the scenario's (see :func:`linearize`).
+
+    Returns
+    -------
+    Margins
+        ``loop`` (the ``control.StateSpace`` L), ``gain_margin`` (ratio), ``phase_margin``
+        [deg], ``stability_margin``, the crossover frequencies ``w_phase_crossover``,
+        ``w_gain_crossover``, ``w_stability`` [rad/s] and ``f_phase_crossover``,
+        ``f_gain_crossover`` [Hz]. A margin that does not exist is ``inf``. The backstepping
+        law's loop gain can cross 0 dB more than once; python-control reports the smallest
+        margin, and the poles (:func:`linearize`) are the stability verdict.
+
+    Raises
+    ------
+    ScenarioError
+        As :func:`linearize` with ``loop="closed"``.
+
+    See Also
+    --------
+    loop_gain : The loop gain L.
+
+    Examples
+    --------
+    >>> import ehpy
+    >>> sc = ehpy.Scenario.builtin("paper").replace(**{"controller.kind": "pid", "sim.control_period": 1e-4})
+    >>> m = ehpy.margins(sc, at=0.5)
+    >>> bool(m.phase_margin > 0), m.loop.dt
+    (True, 0.0001)
+    """
+    control = require_control()
+    lg = loop_gain(sc, at, controller=controller)
+    return _margins_of(control, lg)
+
+
+def _margins_of(control: Any, lg: Any) -> Margins:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # python-control's remarks on its method
+        gm, pm, sm, wpc, wgc, wms = control.stability_margins(lg, returnall=False)
+    gm, pm, wpc, wgc = _refined(lg, float(gm), float(pm), float(wpc), float(wgc))
+    return Margins(lg, gm, pm, float(sm), wpc, wgc, float(wms), list(getattr(lg, "ehpy_notes", [])))
+
+
+def _refined(lg: Any, gm: float, pm: float, wpc: float, wgc: float) -> tuple[float, float, float, float]:
+    """python-control's crossovers solved exactly on L's own response: for a sampled loop it
+    falls back to a frequency grid, a few % off. Each is refined only where it brackets a root."""
+    from scipy.optimize import brentq
+
+    def h(w: float) -> complex:
+        return complex(np.asarray(lg(np.exp(1j * w * lg.dt) if lg.dt else 1j * w)).ravel()[0])
+
+    top = math.pi / lg.dt if lg.dt else math.inf
+
+    def root(f: Any, w0: float) -> float | None:
+        if not (math.isfinite(w0) and w0 > 0):
+            return None
+        for r in (1.02, 1.1, 1.3):
+            lo, hi = w0 / r, min(w0 * r, top * (1 - 1e-9))
+            try:
+                if f(lo) * f(hi) < 0:
+                    return float(brentq(f, lo, hi, xtol=1e-12 * w0, rtol=1e-13))
+            except ValueError:
+                return None
+        return None
+
+    w = root(lambda x: abs(h(x)) - 1.0, wgc)
+    if w is not None:
+        wgc, pm = w, float((math.degrees(np.angle(h(w))) % 360.0) - 180.0)
+    w = root(lambda x: h(x).imag, wpc)
+    if w is not None and h(w).real < 0:
+        wpc, gm = w, float(-1.0 / h(w).real)
+    return gm, pm, wpc, wgc
 
 
 def tracking_response(sys: Any, omega: np.ndarray) -> np.ndarray:
@@ -665,9 +1015,14 @@ def tracking_response(sys: Any, omega: np.ndarray) -> np.ndarray:
     return out
 
 
+def _hz(w: float) -> str:
+    return f"{w / (2 * math.pi):.4g} Hz"
+
+
 @dataclass
 class LoopSummary:
-    """Poles, margins (loop broken at the plant input) and the tracking bandwidth."""
+    """Poles, margins (loop broken at the plant input) and the tracking bandwidth; the
+    frequencies in rad/s (python-control's unit), printed in Hz."""
 
     poles: np.ndarray
     gain_margin: float
@@ -680,9 +1035,9 @@ class LoopSummary:
     notes: list[str] = field(default_factory=list)
 
     def lines(self) -> list[str]:
-        gm = "inf" if not np.isfinite(self.gain_margin) else f"{20 * math.log10(self.gain_margin):.2f} dB"
-        pm = "inf" if not np.isfinite(self.phase_margin) else f"{self.phase_margin:.2f} deg"
-        out = [f"discrete-time, period {self.dt:.3g} s" if self.dt else "continuous-time"]
+        gm = "inf" if not np.isfinite(self.gain_margin) else f"{20 * math.log10(self.gain_margin):.4g} dB"
+        pm = "inf" if not np.isfinite(self.phase_margin) else f"{self.phase_margin:.4g} deg"
+        out = [f"discrete-time, period {self.dt:.4g} s" if self.dt else "continuous-time"]
         out.append("poles (%s):" % ("z" if self.dt else "1/s"))
         for p in sorted(self.poles, key=lambda z: -abs(z)):
             if p.imag < 0:
@@ -693,12 +1048,12 @@ class LoopSummary:
             out.append(s)
         out.append("stable" if self.stable else "UNSTABLE")
         if np.isfinite(self.gain_margin) or np.isfinite(self.phase_margin):
-            out.append(f"gain margin {gm} at {self.w_phase_crossover:.4g} rad/s, phase margin {pm} at "
-                       f"{self.w_gain_crossover:.4g} rad/s (loop broken at the plant input)")
+            out.append(f"gain margin {gm} at {_hz(self.w_phase_crossover)}, phase margin {pm} at "
+                       f"{_hz(self.w_gain_crossover)} (loop broken at the plant input)")
         else:
             out.append("gain margin inf, phase margin inf (loop broken at the plant input)")
         bw = "beyond the frequencies scanned (|y/yd| stays within 3 dB)" if not np.isfinite(self.bandwidth) \
-            else f"{self.bandwidth:.4g} rad/s ({self.bandwidth / (2 * math.pi):.4g} Hz)"
+            else _hz(self.bandwidth)
         out.append(f"tracking bandwidth (y/yd, -3 dB): {bw}")
         return out
 
@@ -708,16 +1063,14 @@ def _omega_grid(dt: float) -> np.ndarray:
     return np.logspace(-1, math.log10(top), 2000)
 
 
-def summarize(sc: Scenario | str | os.PathLike[str], at: float = 0.0) -> LoopSummary:
+def summarize(sc: Scenario | str | os.PathLike[str], at: float = 0.0, *, controller: Any = None) -> LoopSummary:
     """Poles, gain and phase margins and tracking bandwidth of the closed loop at ``at``."""
     control = require_control()
     sc = _as_scenario(sc)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", LinearizationWarning)
-        cl = linearize(sc, "closed", at)
-    op = cl.ehpy_at
-    lg = to_statespace(loop_gain(sc, op.x3, op.xv, op.u, op), "loop")
-    gm, pm, _, wpc, wgc, _ = control.stability_margins(lg, returnall=False)
+    _check_servo(sc)
+    op, held = _law_point(sc, at, controller)
+    cl, notes = _closed_system(sc, op, held)
+    m = _margins_of(control, _closed_system(sc, op, held, loop_gain=True)[0])
     poles = np.asarray(cl.poles())
     stable = bool(np.all(np.abs(poles) < 1)) if cl.dt else bool(np.all(poles.real < 0))
     w = _omega_grid(cl.dt)
@@ -725,39 +1078,35 @@ def summarize(sc: Scenario | str | os.PathLike[str], at: float = 0.0) -> LoopSum
     ref = mag[0]
     below = np.nonzero(mag < ref / math.sqrt(2))[0]
     bw = float(w[below[0]]) if len(below) else math.inf
-    return LoopSummary(poles, float(gm), float(pm), float(wgc), float(wpc), bw, stable, float(cl.dt or 0.0),
-                       list(cl.ehpy_notes))
+    return LoopSummary(poles, m.gain_margin, m.phase_margin, m.w_gain_crossover, m.w_phase_crossover, bw, stable,
+                       float(cl.dt or 0.0), notes)
 
 
-def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str], loop: str = "closed",
-              at: float = 0.0) -> None:
-    """Writes a Bode plot (.png): y/yd of the closed loop, or u → y of the plant."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..result import atomic_write
+def bode_figure(sc: Scenario | str | os.PathLike[str], loop: str = "closed", at: float = 0.0, *,
+                controller: Any = None) -> Any:
+    """The Bode figure of y/yd of the closed loop, or of u → y of the plant (a matplotlib Figure)."""
+    from ..plots.bode import bode_axes
     sc = _as_scenario(sc)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", LinearizationWarning)
-        sys = linearize(sc, loop, at)
+        sys = linearize(sc, loop, at, controller=controller)
     w = _omega_grid(sys.dt)
     if loop == "closed":
         h = tracking_response(sys, w)
         label = "y / yd"
     else:
-        h = np.asarray(sys(1j * w))[0, 0]
-        label = "y / u [m]"
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
-    ax1.semilogx(w / (2 * math.pi), 20 * np.log10(np.abs(h)))
-    ax1.set_ylabel(f"|{label}| [dB]")
-    ax1.grid(True, which="both", alpha=0.3)
-    ax2.semilogx(w / (2 * math.pi), np.degrees(np.unwrap(np.angle(h))))
-    ax2.set_ylabel("phase [deg]")
-    ax2.set_xlabel("frequency [Hz]")
-    ax2.grid(True, which="both", alpha=0.3)
-    ax1.set_title(f"{sc.source}: {loop} loop linearised at t = {at:g} s")
-    fig.tight_layout()
+        h = np.asarray(sys(np.exp(1j * w * sys.dt) if sys.dt else 1j * w))[0, 0]
+        label = "y / u [m/V]"
+    return bode_axes(w / (2 * math.pi), h, label, f"{sc.source}: {loop} loop linearised at t = {at:g} s")
+
+
+def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str], loop: str = "closed",
+              at: float = 0.0, *, controller: Any = None) -> None:
+    """Writes a Bode plot (.png): y/yd of the closed loop, or u → y of the plant."""
+    import matplotlib.pyplot as plt
+
+    from ..result import atomic_write
+    fig = bode_figure(sc, loop, at, controller=controller)
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
     plt.close(fig)
 
@@ -803,8 +1152,7 @@ def cmd_linearize(args: Any) -> int:
 
 def add_parsers(sub: Any) -> None:
     """Registers ``ehpy linearize``."""
-    s = sub.add_parser("linearize", help="linear model around the run's trajectory: poles, margins, bandwidth "
-                       "(needs python-control: pip install ehpy[control])")
+    s = sub.add_parser("linearize", help="linear model around the run's trajectory: poles, margins, bandwidth")
     s.add_argument("scenario", help="a scenario file or a built-in name")
     s.add_argument("--loop", choices=["plant", "closed"], default="closed",
                    help="the plant u -> y, x3, or the closed loop yd, d -> y, u (default: closed; ehpy.linearize's default is plant)")

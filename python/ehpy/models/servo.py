@@ -205,6 +205,23 @@ def to_core(resolved: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, st
     return numbers, texts, tables
 
 
+#: The metrics of an estimate a law without that estimator does not have (docs/metrics.md): left
+#: empty (NaN) rather than reported as the error of an estimate that is never made.
+OBSERVER_METRICS = {"rms_dhat_err": ("backstepping-dob",)}
+
+
+def blank_unobserved(resolved: Mapping[str, Any], metrics: np.ndarray) -> np.ndarray:
+    """``metrics`` (runs × SERVO_METRICS) with the estimate metrics of a controller that has
+    no such estimator set to NaN (``rms_dhat_err`` of a PID, plain backstepping or open loop)."""
+    kind = resolved["controller"]["kind"]
+    cols = [SERVO_METRICS.index(m) for m, kinds in OBSERVER_METRICS.items() if kind not in kinds]
+    if not cols:
+        return metrics
+    out = np.array(metrics, dtype=np.float64, copy=True)
+    out[:, cols] = np.nan
+    return out
+
+
 class ServoModel(Model):
     """``servo`` and ``pump-fed``: one class, two names (the core tells them apart)."""
 
@@ -269,7 +286,7 @@ class ServoModel(Model):
         traj = out["traj"][0]
         names = self.signal_names(sc.resolved)
         signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS) if name in names}
-        row = out["metrics"][0]
+        row = blank_unobserved(sc.resolved, out["metrics"])[0]
         metrics = {name: float(row[i]) for i, name in enumerate(SERVO_METRICS)}
         return Result(out["t"], signals, metrics, int(metrics["status"]), sc.to_toml(), sc.model, self.statuses)
 
@@ -288,7 +305,8 @@ class ServoModel(Model):
         traj = out["traj"]
         if traj is not None and len(names) < len(SERVO_SIGNALS):
             traj = traj[:, [i for i, s in enumerate(SERVO_SIGNALS) if s in names]]
-        return BatchResult(overrides, out["metrics"], out["t"], traj, out["invalid"], SERVO_METRICS, tuple(names))
+        return BatchResult(overrides, blank_unobserved(sc.resolved, out["metrics"]), out["t"], traj, out["invalid"],
+                           SERVO_METRICS, tuple(names))
 
     def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
         return sorted([*SERVO_NUMERIC_KEYS, *(BOTH + k for k in PLANT_MODEL)])

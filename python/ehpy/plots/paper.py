@@ -84,7 +84,7 @@ def paper_figures(out: Path, R: Mapping[str, Result], bound: float, t_skip: floa
         ax.plot(a.t, a["u"], lw=1, label="with DOB")
         ax.plot(b.t, b["u"], lw=1, alpha=0.8, label="without DOB")
         ax.set_xlabel("time [s]")
-        ax.set_ylabel("control input u [-]")
+        ax.set_ylabel("control input u [V]")
         ax.set_title("Control input")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right")

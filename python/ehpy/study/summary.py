@@ -24,6 +24,21 @@ def _g(x: float) -> str:
     return "—" if not np.isfinite(x) else f"{x:.4g}"
 
 
+def _name(m: str) -> str:
+    """A metric with its unit, e.g. ``rmse_e [m]``."""
+    from ..units import label
+    return label(m)
+
+
+def _cells(v: np.ndarray, sep: str) -> str:
+    """p5/p50/p95 of a metric's values over the successful runs: "—" with none, blank where
+    every value is NaN (an estimate the controller does not make, e.g. rms_dhat_err of a PID)."""
+    if len(v) and np.all(np.isnan(v)):
+        return ""
+    v = v[np.isfinite(v)]
+    return sep.join(_g(x) for x in np.percentile(v, PERCENTILES)) if len(v) else "—"
+
+
 CIRCUIT_STATUS_NAMES = CIRCUIT_STATUS.failures()
 
 
@@ -59,10 +74,8 @@ def _uncontrolled_summary(df: Any, spec: StudySpec, envelope_note: str | None) -
     for m in spec.metric_names:
         if m in NOT_SUMMARIZED:
             continue
-        v = ok[m].to_numpy(dtype=float)
-        v = v[np.isfinite(v)]
-        cells = [_g(x) for x in np.percentile(v, PERCENTILES)] if len(v) else ["—"] * 3
-        L.append(f"| {m} | " + " | ".join(cells) + " |")
+        c = _cells(ok[m].to_numpy(dtype=float), " | ")
+        L.append(f"| {_name(m)} | " + (c if c.count("|") == 2 else " | ".join([c] * 3)) + " |")
     return "\n".join(L) + "\n"
 
 
@@ -115,12 +128,8 @@ def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str
           "|---|" + "---|" * len(spec.controllers)]
     ok = {c: df[(df["controller"] == c) & (df["status"] == 0)] for c in spec.controllers}
     for m in SUMMARY_METRICS:
-        cells = []
-        for c in spec.controllers:
-            v = ok[c][m].to_numpy(dtype=float)
-            v = v[np.isfinite(v)]
-            cells.append(" / ".join(_g(x) for x in np.percentile(v, PERCENTILES)) if len(v) else "—")
-        L.append(f"| {m} | " + " | ".join(cells) + " |")
+        cells = [_cells(ok[c][m].to_numpy(dtype=float), " / ") for c in spec.controllers]
+        L.append(f"| {_name(m)} | " + " | ".join(cells) + " |")
     if len(spec.controllers) > 1:
         a = spec.controllers[0]
         L += ["", f"## Paired comparison against {a} (A)", "",
