@@ -835,10 +835,9 @@ def _closed_system(sc: Scenario, op: OperatingPoint, held: HeldLaw | None,
 
 
 def loop_gain(sc: Scenario | str | os.PathLike[str], at: float = 0.0, *, controller: Any = None) -> Any:
-    """The loop broken at the plant input, linearised at time ``at``: L from an injected u to
-    the law's u.
+    """The loop broken at the plant input, linearised at time ``at``.
 
-    The sign is that of negative feedback: the closed loop is L / (1 + L) at the break, so
+    L goes from an injected u to the law's u, with the sign of negative feedback: the closed loop is L / (1 + L) at the break, so
     python-control's ``stability_margins(L)`` are the loop's gain and phase margins.
 
     Parameters
