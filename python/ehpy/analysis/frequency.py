@@ -289,10 +289,11 @@ def cmd_frequency_response(args: Any) -> int:
     fr = frequency_response(sc, freqs, amps, periods=args.periods, threads=args.threads)
     print(f"{sc.source}: {fr.gain.size} runs (t_end {fr.t_end:.4g} s, transient {fr.t_settle:.4g} s discarded), "
           f"linearised at t = {fr.at:.4g} s")
-    print(f"  {'f [Hz]':>9s} {'amp [m]':>9s} {'gain dB':>9s} {'phase':>8s} {'lin dB':>9s} {'lin ph':>8s} {'distort':>8s}")
+    print(f"  {'f [Hz]':>9s} {'amp [m]':>9s} {'gain [dB]':>9s} {'ph [deg]':>8s} {'lin [dB]':>9s} {'lin [deg]':>9s} "
+          f"{'distort':>8s} {'status':>6s}")
     for r in fr.rows():
-        print(f"  {r['frequency']:9.4g} {r['amplitude']:9.3g} {r['gain_db']:9.3f} {r['phase_deg']:8.2f} "
-              f"{r['linear_gain_db']:9.3f} {r['linear_phase_deg']:8.2f} {r['distortion']:8.2e}")
+        print(f"  {r['frequency']:9.4g} {r['amplitude']:9.4g} {r['gain_db']:9.4g} {r['phase_deg']:8.4g} "
+              f"{r['linear_gain_db']:9.4g} {r['linear_phase_deg']:9.4g} {r['distortion']:8.2e} {r['status']:6d}")
     for note in fr.notes:
         print("  note: " + note)
     if args.out:

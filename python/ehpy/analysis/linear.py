@@ -611,6 +611,7 @@ class HeldLaw:
         self.t: float | None = None
         self.state: dict[str, Any] = {}
         self.reads: set[str] = set()  # what u depends on at the operating point
+        self._period = math.nan
 
     @property
     def control_period(self) -> float:
@@ -1123,7 +1124,7 @@ def cmd_linearize(args: Any) -> int:
             sys = linearize(sc, "plant", args.at)
         print(head)
         op = sys.ehpy_at
-        print(f"  operating point: x3 = {op.x3:.6g} Pa, xv = {op.xv:.6g} m, u = {op.u:.6g}")
+        print(f"  operating point: x3 = {op.x3:.6g} Pa, xv = {op.xv:.6g} m, u = {op.u:.6g} V")
         print("  poles (1/s):")
         for p in sorted(np.asarray(sys.poles()), key=lambda z: -abs(z)):
             if p.imag >= 0:
