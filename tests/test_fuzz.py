@@ -49,8 +49,9 @@ import ehpy
 from ehpy.errors import ScenarioError
 from ehpy.cli import main
 
+# rms_dhat_err is left out: it is empty (NaN) for a controller without the force observer
 METRICS = ["rmse_e", "max_abs_e", "mean_abs_e", "std_abs_e", "iae", "ise", "rms_u", "max_abs_u", "tv_u",
-           "max_abs_x3_over_ps", "rms_vhat_err", "rms_dhat_err"]
+           "max_abs_x3_over_ps", "rms_vhat_err"]
 SHORT = {"sim.t_end": 0.02, "sim.t_skip": 0.01, "sim.save_every": 50}
 tmp = tempfile.mkdtemp(prefix="ehpy-fuzz-")
 
@@ -313,7 +314,8 @@ def check_cli(ans: dict | None, what: str):
 
 
 def metrics_nan(metrics: dict) -> list[str]:
-    return [k for k, v in metrics.items() if isinstance(v, str) and k not in ("t_stop",)]
+    # rms_dhat_err: empty (NaN) without the force observer (docs/metrics.md)
+    return [k for k, v in metrics.items() if isinstance(v, str) and k not in ("t_stop", "rms_dhat_err")]
 
 
 def check_result(ans: dict, what: str):

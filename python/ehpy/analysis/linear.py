@@ -819,7 +819,7 @@ def _closed_system(sc: Scenario, op: OperatingPoint, held: HeldLaw | None,
                    loop_gain: bool = False) -> tuple[Any, list[str]]:
     """The closed loop (or its loop gain) as a StateSpace, with the notes on what it assumes."""
     ctl = sc.resolved["controller"]
-    notes = []
+    notes: list[str] = []
     if held is None:
         loop_parts_checks(sc, op.u)
     sys = to_statespace(_closed(sc, op, held, loop_gain), "loop" if loop_gain else "closed")
