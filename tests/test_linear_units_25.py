@@ -321,3 +321,19 @@ def test_u_is_in_volts_in_the_reports_figure_and_table():
     from ehpy import units
     assert units.label("u") == "u [V]"
     assert reproduce._blank(float("nan")) == "" and reproduce._json_metrics({"a": float("nan")}) == {"a": None}
+
+
+def test_cli_linearize_and_frequency_response_take_a_python_law(tmp_path):
+    sets = ["--set", "controller.kind=pid", "--set", "sim.control_period=1e-4", "--set", "sim.force=true",
+            "--set", "controller.ki=0", "--set", "controller.kd=0", "--set", "controller.kp=2000"]
+    r = _ehpy("linearize", "paper", *sets, "--at", "0.5", "--controller", f"{LAWS / 'paper_laws.py'}:P")
+    assert r.returncode == 0, r.stderr
+    m = ehpy.margins(pid_p(), 0.5)  # the built-in PID the P law reproduces
+    assert f"phase margin {m.phase_margin:.4g} deg at {m.f_gain_crossover:.4g} Hz" in r.stdout
+    bad = _ehpy("linearize", "paper", "--set", "sim.control_period=1e-4", "--controller",
+                f"{LAWS / 'paper_laws.py'}:Raises")
+    assert bad.returncode == 3 and bad.stderr.count("\n") == 1 and "law_error" in bad.stderr
+    fr = _ehpy("frequency-response", "paper", *sets, "--freqs", "5,20", "--controller",
+               f"{LAWS / 'paper_laws.py'}:P", "--out", str(tmp_path / "fr"))
+    assert fr.returncode == 0, fr.stderr
+    assert (tmp_path / "fr" / "frequency_response.csv").exists()

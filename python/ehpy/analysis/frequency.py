@@ -280,13 +280,18 @@ def _floats(text: str, name: str) -> list[float]:
 
 
 def cmd_frequency_response(args: Any) -> int:
+    from .linear import run_with_law
+    return run_with_law(_frequency_response_cmd, args)
+
+
+def _frequency_response_cmd(args: Any, law: Any) -> int:
     from ..cli import _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)
     freqs = _floats(args.freqs, "freqs") if args.freqs else None
     amps = _floats(args.amplitudes, "amplitudes") if args.amplitudes else None
-    fr = frequency_response(sc, freqs, amps, periods=args.periods, threads=args.threads)
+    fr = frequency_response(sc, freqs, amps, periods=args.periods, threads=args.threads, controller=law)
     print(f"{sc.source}: {fr.gain.size} runs (t_end {fr.t_end:.4g} s, transient {fr.t_settle:.4g} s discarded), "
           f"linearised at t = {fr.at:.4g} s")
     print(f"  {'f [Hz]':>9s} {'amp [m]':>9s} {'gain [dB]':>9s} {'ph [deg]':>8s} {'lin [dB]':>9s} {'lin [deg]':>9s} "
@@ -320,5 +325,7 @@ def add_parsers(sub: Any) -> None:
     s.add_argument("--threads", type=int, help="threads for the batch (default: all cores)")
     s.add_argument("--out", help="directory for frequency_response.csv and .json")
     s.add_argument("--plot", help="write the Bode plot (.png)")
+    s.add_argument("--controller", metavar="LAWS.py:NAME", help="a law written in Python in place of the scenario's "
+                   "(docs/laws.md)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key, e.g. --set plant.m=12")
     s.set_defaults(func=cmd_frequency_response)

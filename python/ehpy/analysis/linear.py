@@ -639,10 +639,23 @@ class HeldLaw:
 
     def u(self, meas: dict[str, float], ref: dict[str, float]) -> float:
         """The law's u at the held time and state."""
-        from ..law import _split
-        out = self.law(self.t, dict(meas), dict(ref), copy.deepcopy(self.state))
-        u, _ = _split(out, self.ehpy_name, float(self.t or 0.0))
-        return float(np.asarray(u, dtype=float))
+        from ..law import LawError, _split
+        t = float(self.t or 0.0)
+        try:
+            out = self.law(self.t, dict(meas), dict(ref), copy.deepcopy(self.state))
+            u, _ = _split(out, self.ehpy_name, t)
+            v = float(np.asarray(u, dtype=float))
+        except KeyboardInterrupt:
+            raise
+        except LawError:
+            raise
+        except Exception as e:  # the user's law: its failure, said with its name
+            raise LawError(f"law {self.ehpy_name!r} raised at t = {t:.9g} s while being linearised: "
+                           f"{type(e).__name__}: {e}") from e
+        if not math.isfinite(v):
+            raise LawError(f"law {self.ehpy_name!r} returned u = {v} at t = {t:.9g} s while being linearised "
+                           "(a step of 1e-6 of what it reads)")
+        return v
 
 
 def _plant_parts(sc: Scenario, op: OperatingPoint) -> tuple[Matrices, np.ndarray, np.ndarray]:
@@ -782,6 +795,8 @@ def linearize(sc: Scenario | str | os.PathLike[str], loop: str = "plant", at: fl
         Not a servo scenario, an unknown ``loop``, ``at`` outside the run, no law to close
         (``controller.kind = "none"`` and no ``controller``), u at its limit at ``at``; with
         ``controller``, a control period of 0 or ``controller.l3 > 0``.
+    ehpy.law.LawError
+        When the Python law raises or returns a non-finite u, in its run or while linearised.
 
     Examples
     --------
@@ -1111,7 +1126,36 @@ def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str
     plt.close(fig)
 
 
+def cli_law(spec: str | None) -> Any:
+    """The law of ``--controller path/to/laws.py:Name`` (None without it)."""
+    if spec is None:
+        return None
+    from ..law import is_law_spec, load_law
+    if not is_law_spec(spec):
+        raise ScenarioError("--controller", "--controller", spec, 'must be "path/to/laws.py:Name" '
+                            "(a law written in Python; a built-in one is --set controller.kind=...)")
+    return load_law(spec, None, "--controller", "--controller")
+
+
+def run_with_law(cmd: Any, args: Any) -> int:
+    """``cmd(args, law)`` with the law of ``--controller``; a law that raises is its run's
+    status 5, said in one line (exit 3), as for ``ehpy simulate``."""
+    import sys as _sys
+
+    from ..law import LawError
+    law = cli_law(getattr(args, "controller", None))
+    try:
+        return int(cmd(args, law))
+    except LawError as e:
+        print(f"ehpy: status 5 (law_error): {e}", file=_sys.stderr)
+        return 3
+
+
 def cmd_linearize(args: Any) -> int:
+    return run_with_law(_linearize_cmd, args)
+
+
+def _linearize_cmd(args: Any, law: Any) -> int:
     from ..cli import _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
@@ -1121,7 +1165,7 @@ def cmd_linearize(args: Any) -> int:
     if args.loop == "plant":
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", LinearizationWarning)  # printed as notes below
-            sys = linearize(sc, "plant", args.at)
+            sys = linearize(sc, "plant", args.at, controller=law)
         print(head)
         op = sys.ehpy_at
         print(f"  operating point: x3 = {op.x3:.6g} Pa, xv = {op.xv:.6g} m, u = {op.u:.6g} V")
@@ -1135,7 +1179,7 @@ def cmd_linearize(args: Any) -> int:
         with warnings.catch_warnings():
             # python-control's own remarks (e.g. its margin method) are not the user's concern
             warnings.simplefilter("ignore", UserWarning)
-            s = summarize(sc, args.at)
+            s = summarize(sc, args.at, controller=law)
         print(head)
         for line in s.lines():
             print("  " + line)
@@ -1145,7 +1189,7 @@ def cmd_linearize(args: Any) -> int:
             print("  note: a negative margin beside stable poles: the loop gain at u crosses 0 dB or -180 deg more "
                   "than once and the smallest margin is reported; the poles are the stability verdict (docs/linear.md)")
     if args.plot:
-        bode_plot(sc, args.plot, args.loop, args.at)
+        bode_plot(sc, args.plot, args.loop, args.at, controller=law)
         print(f"wrote {args.plot}")
     return 0
 
@@ -1158,5 +1202,7 @@ def add_parsers(sub: Any) -> None:
                    help="the plant u -> y, x3, or the closed loop yd, d -> y, u (default: closed; ehpy.linearize's default is plant)")
     s.add_argument("--at", type=float, default=0.0, help="time of the operating point [s] (default 0)")
     s.add_argument("--plot", help="write a Bode plot (.png)")
+    s.add_argument("--controller", metavar="LAWS.py:NAME", help="a law written in Python in place of the scenario's "
+                   "(docs/laws.md; a law with state is held at its state there)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="change a key, e.g. --set plant.m=12")
     s.set_defaults(func=cmd_linearize)
