@@ -320,7 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
 # subcommands whose module needs more than the core: (module, parser function, name, help)
 SUBCOMMANDS = (("study", "add_montecarlo_parser", "montecarlo", "run a Monte-Carlo study"),
                ("reproduce", "add_reproduce_parser", "reproduce", "the paper's figures and a report"),
-               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"))
+               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"),
+               ("study.worst_case", "add_parser", "worst-case", "search the worst plant of a study's uncertainty set"))
 _PIP = {"SALib": "SALib", "yaml": "pyyaml", "sklearn": "scikit-learn"}
 
 

@@ -44,7 +44,7 @@ DEFAULT_POINTS = 1000          # default trajectory stride keeps at most this ma
 
 
 TOP_KEYS = ("scenario", "n", "seed", "sampler", "controllers", "chunk_size", "set", "vary", "output",
-            "sensitivity", "tune")
+            "sensitivity", "tune", "worst_case", "reliability")
 
 
 OUTPUT_KEYS = ("keep", "stride", "signals", "envelope", "plots")
@@ -104,6 +104,8 @@ class StudySpec:
     laws: dict[str, str] = field(default_factory=dict)   # controller -> law marker (see _law_marker)
     sensitivity: Any = None     # study.sensitivity.Design: its design replaces the sampler
     tune: Any = None            # the raw [tune] table, read by study.tuning
+    worst_case: Any = None      # the raw [worst_case] table, read by study.worst_case
+    reliability: Any = None     # study.reliability.Method: the rare-event estimate replaces the sampler
     _hash: str = ""
 
     @property
@@ -171,7 +173,8 @@ class StudySpec:
                 "stride": self.stride if self.keep == "trajectories" else None,
                 "signals": self.signals if self.keep == "trajectories" else None,
                 "scenarios": self.run_texts(self.keep == "trajectories"),
-                **({"sensitivity": self.sensitivity.identity()} if self.sensitivity is not None else {})}
+                **({"sensitivity": self.sensitivity.identity()} if self.sensitivity is not None else {}),
+                **({"reliability": self.reliability.identity()} if self.reliability is not None else {})}
 
     def hash(self) -> str:
         if not self._hash:
@@ -361,6 +364,13 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
             spec_.scenarios[c] = sc.replace(**{"controller.kind": c}) if model.has_controller and c not in laws else sc
     spec_.laws = laws
     spec_.tune = raw.get("tune")
+    spec_.worst_case = raw.get("worst_case")
+    if "reliability" in raw:  # the estimate's own runs replace the sampler
+        if "sensitivity" in raw:
+            raise ScenarioError(source, "reliability", raw["reliability"], "a study has either [sensitivity] or "
+                                "[reliability]; remove one")
+        from . import reliability
+        reliability.attach(spec_, raw["reliability"])
     if "sensitivity" in raw:  # the method's design replaces the sampler (spec_.n becomes its rows)
         from . import sensitivity
         sensitivity.attach(spec_, raw["sensitivity"])
