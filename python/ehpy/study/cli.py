@@ -48,6 +48,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     spec = load_study(args.study, changes=changes)
     st = run_study(spec, out=args.out or default_out(spec), client=args.scheduler, progress=True, threads=args.threads,
                    resume=args.resume, chunk_size=args.chunk_size)
+    if spec.reliability is not None:
+        from .reliability import print_summary
+        return print_summary(st, args.resume)
     if args.resume and not st.runs_this_call:
         print(f"{st.spec.name}: already complete in {st.out.dir}; nothing to run (summary and plots redrawn)")
     rate = st.runs_this_call / st.elapsed if st.elapsed > 0 else float("nan")

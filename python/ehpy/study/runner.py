@@ -142,6 +142,9 @@ def _start_locked(spec: StudySpec, outdir: Path, ex: Executor, progress: bool, r
         if chunks.is_dir():
             shutil.rmtree(chunks)  # leftovers without a manifest cannot be trusted
         _write_manifest(paths.manifest, _manifest(spec, digest, chunk, complete=False))
+    if spec.reliability is not None:  # an adaptive estimate: its own runs, cached chunk by chunk
+        from . import reliability
+        return reliability.run(spec, paths, ex, progress, chunk, complete, t0)
     values = spec.samples()
     import pyarrow.parquet  # noqa: F401  (imported now, so a chunk's write takes milliseconds)
     return _run(spec, paths, chunks, values, digest, chunk, complete, ex, progress, t0)

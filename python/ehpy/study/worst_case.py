@@ -488,7 +488,7 @@ def plot_convergence(ws: WorstSpec, data: Mapping[str, Any], path: Path) -> Path
         if pts:
             ax.plot(*zip(*pts), ".", color=col[c], ms=3, alpha=0.5)
         for r0, r1 in zip(h, h[1:]):
-            if r1["restart"] != r0["restart"]:
+            if r1["restart"] != r0["restart"] and r0["restart"] >= 0:
                 ax.axvline(r0["runs"], color=col[c], ls=":", lw=0.8)
         if e["mc_max"] is not None:
             ax.axhline(e["mc_max"], color=col[c], ls="--", lw=1, label=f"{c}: plain sample of {e['mc_runs']}")
