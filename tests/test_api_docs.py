@@ -14,6 +14,7 @@ API = [
     "ehpy.Scenario", "ehpy.Scenario.load", "ehpy.Scenario.loads", "ehpy.Scenario.builtin",
     "ehpy.Scenario.from_arg", "ehpy.Scenario.replace", "ehpy.Scenario.get", "ehpy.Scenario.to_toml",
     "ehpy.simulate", "ehpy.simulate_batch", "ehpy.montecarlo", "ehpy.sensitivity", "ehpy.tune",
+    "ehpy.worst_case", "ehpy.reliability",
     "ehpy.linearize", "ehpy.frequency_response", "ehpy.fit",
     "ehpy.Result", "ehpy.Result.status_text", "ehpy.Result.save", "ehpy.Result.to_pandas",
     "ehpy.Result.to_xarray", "ehpy.BatchResult", "ehpy.BatchResult.status", "ehpy.BatchResult.to_pandas",

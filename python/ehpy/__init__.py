@@ -32,10 +32,12 @@ __all__ = [
     "frequency_response",
     "linearize",
     "montecarlo",
+    "reliability",
     "sensitivity",
     "simulate",
     "simulate_batch",
     "tune",
+    "worst_case",
 ]
 
 # the modules' names before ehpy.analysis (ehpy.linear, ehpy.frequency, ehpy.fit) still import,
@@ -185,3 +187,115 @@ def tune(study: Any, out: Any = None, *, resume: bool = False, threads: int | No
     """
     from .study.tuning import tune as run
     return run(study, out, resume=resume, threads=threads, progress=progress, plots=plots)
+
+
+def worst_case(study: Any, out: Any = None, *, threads: int | None = None, progress: bool = True,
+               plots: bool = True) -> Any:
+    """Search the worst plant of a study's uncertainty set, per controller (docs/robustness.md).
+
+    Parameters
+    ----------
+    study : str, path or dict
+        A study file (its ``[worst_case]`` table: ``metric``, ``budget``, ``tail``, ``minimise``;
+        every key has a default), a built-in study name or the study as a dict.
+    out : str or path, optional
+        The output directory: ``worst_case.json``, ``convergence.png`` and one
+        ``worst-CONTROLLER.png`` per controller. None (the default) writes nothing: the search
+        runs in a temporary directory, removed before returning.
+    threads : int, optional
+        Threads (default: all cores).
+    progress : bool, default True
+        Show a progress bar.
+    plots : bool, default True
+        Draw the figures.
+
+    Returns
+    -------
+    ehpy.study.worst_case.WorstCaseResult
+        ``result[controller]`` is that controller's entry of worst_case.json: ``worst`` (key to
+        value), ``value``, ``index`` (the run's noise stream), ``runs``, ``mc_max`` (the largest
+        value of a plain random sample of as many runs), ``failures``, ``history``; ``data`` is
+        the whole file, ``out`` the directory (None when nothing was written).
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid study or ``[worst_case]`` table, before any run.
+
+    See Also
+    --------
+    reliability : How likely a failure is, rather than the worst point.
+
+    Examples
+    --------
+    >>> study = {"scenario": "paper", "n": 8, "controllers": ["backstepping-dob"],
+    ...          "set": {"sim.t_end": 0.2, "sim.t_skip": 0.1},
+    ...          "vary": {"plant.kv": {"dist": "uniform", "rel": 0.2}},
+    ...          "worst_case": {"metric": "max_abs_e", "budget": 24}}
+    >>> res = ehpy.worst_case(study, progress=False)
+    >>> e = res["backstepping-dob"]
+    >>> e["runs"] <= 24, e["value"] >= e["mc_max"], sorted(e["worst"])
+    (True, True, ['plant.kv'])
+    """
+    from .study.worst_case import worst_case as run
+    return run(study, out, threads=threads, progress=progress, plots=plots)
+
+
+def reliability(study: Any, out: Any = None, *, client: Any = None, progress: bool = True,
+                threads: int | None = None, resume: bool = False, chunk_size: int | None = None,
+                **table: Any) -> Any:
+    """Estimate the probability of a rare event over a study's uncertainty (docs/robustness.md).
+
+    Parameters
+    ----------
+    study : str, path or dict
+        A study with a ``[reliability]`` table (``event``, ``method``, ``target_cov``,
+        ``budget``), a built-in study name or the study as a dict.
+    out : str or path, optional
+        The output directory: ``reliability.json``, ``reliability.md``, ``reliability.png``
+        and ``metrics.parquet`` (every run). None writes nothing: the estimate runs in a
+        temporary directory, removed before returning.
+    client : distributed.Client or str, optional
+        A Dask client or scheduler address for the runs.
+    progress : bool, default True
+        Show a progress bar.
+    threads : int, optional
+        Threads per process (default: all cores).
+    resume : bool, default False
+        Complete an interrupted estimate in ``out``.
+    chunk_size : int, optional
+        Runs per chunk (the unit written to disk and resumed).
+    **table
+        ``[reliability]`` keys to set or change (``method=``, ``budget=``, …).
+
+    Returns
+    -------
+    dict
+        The contents of reliability.json: per controller (``["controllers"][name]``) ``p_f``,
+        ``cov``, ``ci95``, ``runs``, ``events``, ``failed_runs``, and with ``form-is`` the
+        ``design_point`` and ``beta``.
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid study or ``[reliability]`` table, before any run.
+
+    See Also
+    --------
+    worst_case : The worst point of the set, rather than a probability.
+
+    Examples
+    --------
+    >>> study = {"scenario": "paper", "n": 50, "controllers": ["backstepping-dob"],
+    ...          "set": {"sim.t_end": 0.2, "sim.t_skip": 0.1},
+    ...          "vary": {"plant.kv": {"dist": "normal", "rel": 0.1}},
+    ...          "reliability": {"event": {"metric": "max_abs_e", "above": 2e-4}, "method": "mc",
+    ...                          "budget": 200, "target_cov": 0.5}}
+    >>> res = ehpy.reliability(study, progress=False)
+    >>> e = res["controllers"]["backstepping-dob"]
+    >>> e["runs"] <= 200, e["ci95"][0] <= e["p_f"] <= e["ci95"][1]
+    (True, True)
+    """
+    from .study.reliability import reliability as run
+    return run(study, out, client=client, progress=progress, threads=threads, resume=resume,
+               chunk_size=chunk_size, **table)

@@ -366,10 +366,10 @@ def run_controller(ws: WorstSpec, controller: str, threads: int | None = None, p
 
 @dataclass
 class WorstCaseResult:
-    """``data`` (all of worst_case.json), ``out`` (DIR), ``plots`` (paths)."""
+    """``data`` (all of worst_case.json), ``out`` (DIR; None when nothing was written), ``plots``."""
 
     data: dict[str, Any]
-    out: Path
+    out: Path | None
     plots: list[Path]
     elapsed: float
 
@@ -395,7 +395,12 @@ def worst_case(study: Any, out: str | os.PathLike | None = None, *, threads: int
     ws = parse(spec)
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise ScenarioError("--threads", "", threads, "must be an integer >= 1")
-    outdir = Path(out) if out is not None else default_out(ws)
+    if out is None:  # nothing written: a temporary directory, removed before returning
+        import tempfile
+        with tempfile.TemporaryDirectory(prefix="ehpy-worst-") as tmp:
+            r = worst_case(spec, Path(tmp) / "wc", threads=threads, progress=progress, plots=False)
+        return WorstCaseResult(r.data, None, [], r.elapsed)
+    outdir = Path(out)
     check_out_dir(outdir)
     with study_lock(outdir):
         bar = None
@@ -557,7 +562,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def cmd_worst_case(args: argparse.Namespace) -> int:
-    r = worst_case(args.study, out=args.out, threads=args.threads, progress=True)
+    from . import load_study
+    ws = parse(load_study(args.study))
+    r = worst_case(ws.study, out=args.out or default_out(ws), threads=args.threads, progress=True)
     d = r.data
     word = "smallest" if d["direction"] == "min" else "largest"
     print(f"{d['study']}: worst case of {d['metric']} ({word}) over {', '.join(d['keys'])} in {r.elapsed:.1f} s")
@@ -575,11 +582,13 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
         print(f"  {e['runs']} search runs ({'vertices, ' if e['vertices'] else ''}{e['restarts']} CMA-ES starts); "
               f"plain sample of {e['mc_runs']}: {word} {mc}; failed runs: {e['n_failures']}")
         failed += e["n_failures"]
+    assert r.out is not None
     print(f"worst case: {r.out / 'worst_case.json'}")
     for p in r.plots:
         print(f"plot:     {p}")
     if failed:
         import sys
-        print(f"ehpy: {failed} runs failed (listed under failures in {r.out / 'worst_case.json'})", file=sys.stderr)
+        print(f"ehpy: {failed} runs failed (listed under failures in {r.out / 'worst_case.json'})",
+              file=sys.stderr)
         return 3
     return 0
