@@ -231,10 +231,10 @@ def worst_case(study: Any, out: Any = None, *, threads: int | None = None, progr
     >>> study = {"scenario": "paper", "n": 8, "controllers": ["backstepping-dob"],
     ...          "set": {"sim.t_end": 0.2, "sim.t_skip": 0.1},
     ...          "vary": {"plant.kv": {"dist": "uniform", "rel": 0.2}},
-    ...          "worst_case": {"metric": "max_abs_e", "budget": 24}}
+    ...          "worst_case": {"metric": "max_abs_e", "budget": 40}}
     >>> res = ehpy.worst_case(study, progress=False)
     >>> e = res["backstepping-dob"]
-    >>> e["runs"] <= 24, e["value"] >= e["mc_max"], sorted(e["worst"])
+    >>> e["runs"] <= 40, e["value"] >= e["mc_max"], sorted(e["worst"])
     (True, True, ['plant.kv'])
     """
     from .study.worst_case import worst_case as run

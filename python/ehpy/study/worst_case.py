@@ -7,7 +7,7 @@ A study file gains one table::
     minimise = false        # true: search the smallest value instead (a margin metric)
     budget = 600            # runs of the search per controller (vertices included)
     tail = 0.001            # an unbounded side of a distribution is searched up to this quantile
-    popsize = 8             # optional: the first CMA-ES population; default 4 + 3 ln D
+    popsize = 16            # optional: the first CMA-ES population; default max(16, 4 + 3 ln D)
     sigma0 = 0.3            # optional: the first step, as a fraction of the quantile cube
     seed = 1                # optional: the search's and the plain sample's seed; default the study's
 
@@ -58,6 +58,9 @@ from ..result import atomic_write
 
 WC_KEYS = ("metric", "minimise", "budget", "tail", "popsize", "sigma0", "seed")
 FORMAT = "ehpy-worst-case/1"
+# the default first population: a batch this large runs on every core in SIMD lanes, a smaller
+# one serially on one thread at nearly the same cost (CMA-ES's own default 4 + 3 ln D is 8 at D = 4)
+MIN_POP = 16
 BIG = 1e30  # a failure's CMA-ES score (CMA-ES ranks only; tolfun checks are off)
 
 
@@ -123,7 +126,7 @@ def parse(spec: Any) -> WorstSpec:
     if not isinstance(minimise, bool):
         raise ScenarioError(source, "worst_case.minimise", minimise, "must be true or false")
     d = len(spec.vary)
-    popsize = _int(source, "worst_case.popsize", raw.get("popsize", 4 + int(3 * math.log(max(d, 2)))), 2)
+    popsize = _int(source, "worst_case.popsize", raw.get("popsize", max(MIN_POP, 4 + int(3 * math.log(max(d, 2))))), 2)
     budget = _int(source, "worst_case.budget", raw.get("budget", 1000), 2 * popsize,
                   f" (two populations of {popsize})")
     tail = raw.get("tail", 1e-3)
