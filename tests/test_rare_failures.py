@@ -216,3 +216,14 @@ def test_bad_reliability_table_is_one_line_before_any_run(tmp_path, capsys, tabl
     err = capsys.readouterr().err
     assert rc == 2 and key in err and err.count("\n") == 1, err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_command_says_loudly_when_no_event_was_seen(tmp_path, capsys):
+    d = tiny("mc", event={"metric": "max_abs_e", "above": 1.0}, budget=100, n=50)
+    p = tmp_path / "s.toml"
+    p.write_text(_toml.dumps(d))
+    rc = cli.main(["montecarlo", str(p), "--out", str(tmp_path / "out")])
+    cap = capsys.readouterr()
+    assert rc == 3 and "no event seen" in cap.err
+    assert "p_f = 0," in cap.out and "95 % [0, 0.0362]" in cap.out
+    assert "not 0" in (tmp_path / "out" / "reliability.md").read_text()

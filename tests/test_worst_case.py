@@ -17,6 +17,7 @@ from ehpy import cli
 from ehpy import study as st
 from ehpy.study import worst_case as wc
 
+NAMES = ehpy.Scenario.builtin("paper").model_impl.metric_names(ehpy.Scenario.builtin("paper").resolved)
 # an analytic metric's peak, in key units, inside the box
 PEAK = {"plant.m": 12.0, "plant.beta_e": 2.1e9, "disturbance.amplitude": 140.0}
 WIDTH = {"plant.m": 2.5, "plant.beta_e": 0.1e9, "disturbance.amplitude": 15.0}
@@ -48,7 +49,7 @@ def fake_runs(monkeypatch, fail=None):
 
     def run_chunk(scenarios, keys, values, seeds, first, trajectories=False, signals=(), threads=None,
                   progress=None):
-        names = ehpy.Scenario.builtin("paper").model_impl.metric_names(ehpy.Scenario.builtin("paper").resolved)
+        names = NAMES
         m = len(values)
         sizes.append(m)
         out = np.zeros((len(scenarios), m, len(names)))
@@ -179,3 +180,22 @@ def test_bad_worst_case_table_is_one_line_before_any_run(tmp_path, capsys, table
     err = capsys.readouterr().err
     assert rc == 2 and key in err and err.count("\n") == 1, err
     assert not (tmp_path / "out").exists()
+
+
+def test_minimise_searches_the_smallest_value(monkeypatch, tmp_path):
+    fake_runs(monkeypatch)
+    real = st.chunks.run_chunk
+
+    def upside_down(*a, **k):  # a margin metric: -ln(peak), smallest (0) at PEAK
+        res = real(*a, **k)
+        i = NAMES.index("max_abs_e")
+        res["metrics"][:, :, i] = -np.log(res["metrics"][:, :, i])
+        return res
+
+    monkeypatch.setattr(st.chunks, "run_chunk", upside_down)
+    r = wc.worst_case(analytic_study(minimise=True), out=tmp_path / "wc", progress=False)
+    e = r["backstepping-dob"]
+    assert r.data["direction"] == "min" and e["value"] < 0.01
+    assert e["value"] <= e["mc_max"]  # with minimise, mc_max is the plain sample's smallest value
+    for k, v in e["worst"].items():
+        assert abs(v - PEAK[k]) < 0.2 * WIDTH[k], (k, v)

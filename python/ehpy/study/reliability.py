@@ -29,7 +29,8 @@ Methods, each returning p_f, its coefficient of variation, a 95 % interval and t
   sampling (Papaioannou et al. 2015: all chains step at once, one batch per step, the proposal
   spread adapted towards 44 % acceptance). CoV by Au & Beck's estimate with the chains'
   correlation; the interval is lognormal with that CoV. Independent repetitions are averaged
-  until ``target_cov`` or the budget (a repetition starts only if the budget can pay for one).
+  until ``target_cov`` or the budget (a repetition starts only if the budget can pay for one);
+  from three on, the mean's CoV is the larger of the pooled estimate and the repetitions' spread.
 - ``form-is``: FORM by the improved HL-RF iteration (Zhang & Der Kiureghian 1995; gradients by
   forward differences, one batch per step with the line search's trial points), then importance
   sampling around the design point until ``target_cov``. Reports the design point, beta and
@@ -217,6 +218,17 @@ def _subset_once(g: Limit, d: int, n: int, p0: float, budget: int, rng: np.rando
     return est, runs
 
 
+def _pooled(reps: Sequence[Estimate]) -> tuple[float, float]:
+    """The mean of independent repetitions and its CoV: from each one's own CoV, or from their
+    spread when that is larger (three repetitions or more; each one's CoV is optimistic)."""
+    ps = np.array([e.p for e in reps], dtype=float)
+    p = float(ps.mean())
+    var = float(sum((e.cov * e.p) ** 2 for e in reps)) / len(reps) ** 2   # type: ignore[operator]
+    if len(reps) >= 3:
+        var = max(var, float(ps.var(ddof=1)) / len(reps))
+    return p, (math.sqrt(var) / p if p > 0 else math.inf)
+
+
 def subset(g: Limit, d: int, n: int, p0: float, budget: int, target_cov: float, seed: int) -> Estimate:
     """Subset simulation, repeated independently (the mean of the repetitions) until target_cov."""
     rng = np.random.default_rng([seed, 1])
@@ -230,9 +242,7 @@ def subset(g: Limit, d: int, n: int, p0: float, budget: int, target_cov: float, 
         if not est.complete:
             break
         cost = cost or r
-        p = float(np.mean([e.p for e in reps]))   # type: ignore[misc]
-        var = sum((e.cov * e.p) ** 2 for e in reps) / len(reps) ** 2   # type: ignore[operator]
-        cov = math.sqrt(var) / p if p > 0 else math.inf
+        p, cov = _pooled(reps)
         if cov <= target_cov or runs + cost > budget:
             break
     done = [e for e in reps if e.complete]
@@ -240,9 +250,7 @@ def subset(g: Limit, d: int, n: int, p0: float, budget: int, target_cov: float, 
         out = reps[0]
         out.runs = runs
         return out
-    p = float(np.mean([e.p for e in done]))  # type: ignore[misc]
-    var = sum((e.cov * e.p) ** 2 for e in done) / len(done) ** 2   # type: ignore[operator]
-    cov = math.sqrt(var) / p
+    p, cov = _pooled(done)
     out = Estimate("subset", p, cov, _lognormal_ci(p, cov), runs, events=sum(e.events for e in done),
                    levels=done[0].levels,
                    repetitions=[{"p": e.p, "cov": e.cov, "runs": e.runs, "levels": e.levels} for e in reps])
@@ -251,10 +259,11 @@ def subset(g: Limit, d: int, n: int, p0: float, budget: int, target_cov: float, 
     return out
 
 
-def _form(g: Limit, d: int, budget: int) -> tuple[np.ndarray, float, int, list[dict[str, Any]], list[str]]:
+def _form(g: Limit, d: int, budget: int, start: np.ndarray | None = None) \
+        -> tuple[np.ndarray, float, int, list[dict[str, Any]], list[str]]:
     """Design point by iHL-RF on G = -y (failure G < 0); each step one batch: the point, its
     forward-difference stencil and the line-search trials. Returns (u*, y(u*), runs, trace, notes)."""
-    u = np.zeros(d)
+    u = np.zeros(d) if start is None else np.asarray(start, dtype=float).copy()
     runs = 0
     trace: list[dict[str, Any]] = []
     notes: list[str] = []
@@ -309,11 +318,25 @@ def _form(g: Limit, d: int, budget: int) -> tuple[np.ndarray, float, int, list[d
 def form_is(g: Limit, d: int, n: int, budget: int, target_cov: float, seed: int) -> Estimate:
     """FORM's design point, then importance sampling from N(u*, I) in blocks of n."""
     from scipy.stats import norm
-    u_star, y_star, runs, ftrace, notes = _form(g, d, budget)
-    beta = float(np.linalg.norm(u_star))
-    if y_star > 0 and np.linalg.norm(u_star) < 1e-12:
-        beta = 0.0  # the nominal point itself is in the event
     rng = np.random.default_rng([seed, 2])
+    # a plain sample first: HL-RF starts from its point nearest the event (not the nominal point,
+    # where a metric with its minimum there gives no direction), and it shows whether the points
+    # nearest the event lie on one side of the design point
+    m0 = max(d + 1, min(n, budget // 4))
+    U0 = rng.standard_normal((m0, d))
+    y0 = g(U0, "form start")
+    fin = np.isfinite(y0)
+    start = U0[int(np.argmax(np.where(fin, y0, -np.inf)))] if fin.any() else None
+    u_star, y_star, runs, ftrace, notes = _form(g, d, budget - m0, start)
+    runs += m0
+    beta = float(np.linalg.norm(u_star))
+    if beta > 0:
+        top = U0[y0 >= np.quantile(y0, 0.9)]
+        away = float(np.mean(top @ (u_star / beta) < 0))
+        if away > 0.1:
+            notes.append(f"{100 * away:.0f} % of the plain sample's points nearest the event lie on the far side "
+                         "of the design point: the event region may have several parts, which importance "
+                         "sampling around one point misses; use subset")
     N = 0
     s1 = s2 = 0.0
     k = 0
@@ -813,6 +836,8 @@ def print_summary(st: Any, resumed: bool = False) -> int:
                 bad.append(f"{c}: no event seen, p_f is only bounded")
             elif e["failed_runs"]:
                 bad.append(f"{c}: {e['failed_runs']} runs failed (counted as events)")
+        for note in e["notes"]:
+            print(f"ehpy: warning: {c}: {note}", file=sys.stderr)
     print(f"reliability: {st.out.dir / 'reliability.json'}")
     print(f"report:   {st.out.dir / 'reliability.md'}")
     for p in st.out.plots:
