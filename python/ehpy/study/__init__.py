@@ -4,6 +4,8 @@ The package, in the order a study flows: :mod:`.spec` (the file, validated), :mo
 and :mod:`.sampling` (the values), :mod:`.chunks` (runs of a sample range, their files),
 :mod:`.executors` (here or on Dask), :mod:`.resume` (the output directory and manifest),
 :mod:`.runner` (:func:`run_study`), :mod:`.summary` (summary.md), :mod:`.cli` (``ehpy montecarlo``).
+Beyond sampling: :mod:`.sensitivity` (``[sensitivity]``), :mod:`.tuning` (``ehpy tune``),
+:mod:`.worst_case` (``ehpy worst-case``) and :mod:`.reliability` (``[reliability]``, rare failures).
 
 A study file (TOML)::
 
