@@ -168,7 +168,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         sys.stdout.write(_every_key(args.name) if args.all else builtin_text(args.name))
         return 0
     for names, text, what in ((builtin_names(), builtin_text, "scenarios (ehpy simulate NAME)"),
-                              (studies, study_text, "studies (ehpy montecarlo NAME; with [tune]: ehpy tune NAME)")):
+                              (studies, study_text, ("studies (ehpy montecarlo NAME; with [tune]: ehpy tune NAME; "
+                               "ehpy worst-case NAME)"))):
         print(f"built-in {what}:")
         for name in names:
             first = _first_sentence(text(name), 100 - 21)
