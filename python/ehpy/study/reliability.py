@@ -634,7 +634,7 @@ def run(spec: Any, paths: Any, ex: Any, progress: bool, chunk: int, complete: bo
                 "controllers": per, "hash": spec.hash(), "elapsed": time.perf_counter() - t0}
         text = json.dumps(_strict(data), indent=1, allow_nan=False)
         atomic_write(jpath, lambda tmp: Path(tmp).write_text(text))
-        _write_manifest(paths.manifest, _manifest(spec, spec.hash(), chunk, complete=True))
+        _write_manifest(paths.manifest, {**_manifest(spec, spec.hash(), chunk, complete=True), "runs": len(df)})
         import shutil
         shutil.rmtree(chunks, ignore_errors=True)
     md = report(data)
