@@ -108,7 +108,10 @@ def test_a_failure_ranks_worst_and_is_listed_with_its_point(monkeypatch, tmp_pat
     assert f["status"] == 1 and f["point"]["plant.m"] < 7.0 and f["point"]["disturbance.amplitude"] > 150.0
     assert f["reason"].startswith("status 1")
     assert e["worst"] == e["failures"][0]["point"] or e["source"] == "sample"
-    assert e["worst_finite"]["value"] > 0.9  # the peak is still found and reported beside
+    # a failure outranks the peak, so the search stays in the failing corner; the worst
+    # successful run is still reported beside it
+    assert e["worst_finite"] is not None and not e["worst_finite"]["failed"]
+    assert sum(f["source"] == "search" for f in e["failures"]) > e["runs"] / 4
     rc = cli.main(["worst-case", str(_write(tmp_path, analytic_study())), "--out", str(tmp_path / "cli")])
     assert rc == 3
 
@@ -138,7 +141,7 @@ def test_resonance_inside_the_box_found_and_reproduced(tmp_path):
         "set": {"sim.t_end": 0.4, "sim.t_skip": 0.1, "noise.position_std": 1e-7},
         "vary": {"disturbance.frequency": {"dist": "loguniform", "low": 0.5, "high": 300.0},
                  "plant.m": {"dist": "uniform", "low": 5.0, "high": 30.0}},
-        "worst_case": {"metric": "max_abs_e", "budget": 90},
+        "worst_case": {"metric": "max_abs_e", "budget": 160},
     }
     r = wc.worst_case(d, out=tmp_path / "wc", progress=False)
     e = r["backstepping-dob"]

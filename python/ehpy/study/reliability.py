@@ -223,7 +223,7 @@ def _pooled(reps: Sequence[Estimate]) -> tuple[float, float]:
     spread when that is larger (three repetitions or more; each one's CoV is optimistic)."""
     ps = np.array([e.p for e in reps], dtype=float)
     p = float(ps.mean())
-    var = float(sum((e.cov * e.p) ** 2 for e in reps)) / len(reps) ** 2   # type: ignore[operator]
+    var = float(np.sum((np.array([e.cov for e in reps]) * ps) ** 2)) / len(reps) ** 2
     if len(reps) >= 3:
         var = max(var, float(ps.var(ddof=1)) / len(reps))
     return p, (math.sqrt(var) / p if p > 0 else math.inf)
@@ -293,7 +293,7 @@ def _form(g: Limit, d: int, budget: int, start: np.ndarray | None = None) \
             break
         new = (grad @ u - G) / gn ** 2 * grad
         step = new - u
-        if np.linalg.norm(step) < 1e-3 * max(1.0, np.linalg.norm(u)):
+        if np.linalg.norm(step) < 1e-3 * max(1.0, float(np.linalg.norm(u))):
             u = new
             break
         # merit ½|u|² + c|G| (c > |u|/|grad|), Armijo on the trial points, all in one batch

@@ -299,8 +299,8 @@ def worst_of(ws: WorstSpec, tab: Mapping[str, np.ndarray], sel: np.ndarray) -> d
     if failed.any():
         i = int(idx[np.flatnonzero(failed)[0]])
     else:
-        y = tab["y"][idx]
-        i = int(idx[np.argmin(y) if ws.minimise else np.argmax(y)])
+        ys = tab["y"][idx]
+        i = int(idx[np.argmin(ys) if ws.minimise else np.argmax(ys)])
     y = float(tab["y"][i])
     return {"worst": _point(ws, tab["values"][i]), "value": y if math.isfinite(y) else None,
             "failed": bool(tab["reason"][i] != ""), "status": int(tab["status"][i]), "index": i,
