@@ -32,9 +32,11 @@ Methods, each returning p_f, its coefficient of variation, a 95 % interval and t
   until ``target_cov`` or the budget (a repetition starts only if the budget can pay for one);
   from three on, the mean's CoV is the larger of the pooled estimate and the repetitions' spread.
 - ``form-is``: FORM by the improved HL-RF iteration (Zhang & Der Kiureghian 1995; gradients by
-  forward differences, one batch per step with the line search's trial points), then importance
-  sampling around the design point until ``target_cov``. Reports the design point, beta and
-  FORM's own Phi(-beta) beside the sampled estimate.
+  forward differences, one batch per step with the line search's trial points), started from the
+  point of a plain sample nearest the event, then importance sampling around the design point
+  until ``target_cov``. Reports the design point, beta and FORM's own Phi(-beta) beside the
+  sampled estimate, and a note when the sample's points nearest the event lie on both sides of
+  the design point (an event region in several parts, which sampling around one point misses).
 
 The methods are written here rather than taken from OpenTURNS: its algorithms can take a whole
 sample per call, but they own the loop, so the chunk files, a resume after a kill and Dask
