@@ -202,3 +202,16 @@ def test_minimise_searches_the_smallest_value(monkeypatch, tmp_path):
     assert e["value"] <= e["mc_max"]  # with minimise, mc_max is the plain sample's smallest value
     for k, v in e["worst"].items():
         assert abs(v - PEAK[k]) < 0.2 * WIDTH[k], (k, v)
+
+
+@pytest.mark.parametrize("argv", [
+    ["worst-case", "worst-case", "--out", "{f}/w"],
+    ["worst-case", "worst-case", "--threads", "0", "--out", "{d}/w"],
+])
+def test_bad_output_and_thread_count_are_bad_input_before_any_work(tmp_path, capsys, argv):
+    f = tmp_path / "a-file"
+    f.write_text("x")
+    assert cli.main([a.format(f=f, d=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ehpy: error: --") and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]
