@@ -227,3 +227,26 @@ def test_the_command_says_loudly_when_no_event_was_seen(tmp_path, capsys):
     assert rc == 3 and "no event seen" in cap.err
     assert "p_f = 0," in cap.out and "95 % [0, 0.0362]" in cap.out
     assert "not 0" in (tmp_path / "out" / "reliability.md").read_text()
+
+
+def test_failed_runs_are_events_and_are_counted_apart(tmp_path, monkeypatch):
+    # runs with kv more than 2 standard deviations low fail (status 1, NaN metric): p = Phi(-2)
+    names = st.load_study(tiny()).metric_names
+
+    def run_chunk(scenarios, keys, values, seeds, first, trajectories=False, signals=(), threads=None,
+                  progress=None):
+        u = (values[:, 0] / 1.33e-5 - 1) / 0.1
+        out = np.zeros((1, len(values), len(names)))
+        bad = u < -2.0
+        out[0, :, names.index("max_abs_e")] = np.where(bad, np.nan, 1e-5)
+        out[0, :, names.index("status")] = np.where(bad, 1, 0)
+        return {"first": first, "metrics": out, "t": None, "traj": {},
+                "reasons": np.full((1, len(values)), "", dtype=object)}
+
+    monkeypatch.setattr(st.chunks, "run_chunk", run_chunk)
+    res = ehpy.reliability(tiny("mc", budget=4000, n=1000, target_cov=0.01), out=tmp_path / "r", progress=False)
+    e = res["controllers"]["backstepping-dob"]
+    assert e["runs"] == 4000 and e["events"] == e["failed_runs"] > 0
+    assert e["failed_by_status"] == {"1": e["failed_runs"]}
+    assert e["ci95"][0] <= stats.norm.cdf(-2.0) <= e["ci95"][1]
+    assert any("counted as events" in n for n in e["notes"])
