@@ -189,7 +189,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         sys.stdout.write(_every_key(args.name) if args.all else builtin_text(args.name))
         return 0
     for names, text, what in ((builtin_names(), builtin_text, "scenarios (ehpy simulate NAME)"),
-                              (studies, study_text, "studies (ehpy montecarlo NAME; with [tune]: ehpy tune NAME)")):
+                              (studies, study_text, ("studies (ehpy montecarlo NAME; with [tune]: ehpy tune NAME; "
+                               "ehpy worst-case NAME)"))):
         print(f"built-in {what}:")
         for name in names:
             first = _first_sentence(text(name), 100 - 21)
@@ -341,7 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
 # subcommands whose module needs more than the core: (module, parser function, name, help)
 SUBCOMMANDS = (("study", "add_montecarlo_parser", "montecarlo", "run a Monte-Carlo study"),
                ("reproduce", "add_reproduce_parser", "reproduce", "the paper's figures and a report"),
-               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"))
+               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"),
+               ("study.worst_case", "add_parser", "worst-case", "search the worst plant of a study's uncertainty set"))
 _PIP = {"SALib": "SALib", "yaml": "pyyaml", "sklearn": "scikit-learn"}
 
 
