@@ -390,6 +390,10 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
         if "sensitivity" in raw:
             raise ScenarioError(source, "reliability", raw["reliability"], "a study has either [sensitivity] or "
                                 "[reliability]; remove one")
+        if joint is not None:
+            # its map to standard normal space is per key; correlated keys would be drawn as independent
+            raise ScenarioError(source, "vary.from_fit", from_fit_arg, "[reliability] maps independent keys to "
+                                "standard normal space; vary the fitted keys one by one instead")
         from . import reliability
         reliability.attach(spec_, raw["reliability"])
     if "sensitivity" in raw:  # the method's design replaces the sampler (spec_.n becomes its rows)

@@ -118,6 +118,11 @@ def parse(spec: Any) -> WorstSpec:
             raise ScenarioError(source, f"worst_case.{k}", raw[k], "unknown key; allowed: " + ", ".join(WC_KEYS))
     if not spec.vary:
         raise ScenarioError(source, "vary", {}, "the worst case needs at least one key in [vary]")
+    if getattr(spec, "from_fit", None) is not None:
+        # the search's box is a product of marginal quantile ranges; correlated keys have none
+        raise ScenarioError(source, "vary.from_fit", spec.from_fit.file,
+                            "the worst case searches independent keys; give the fitted keys as [vary] ranges "
+                            "(e.g. estimate ± 3 standard errors) instead")
     names = [m for m in spec.metric_names if m not in ("status", "t_stop")]
     metric = raw.get("metric", "max_abs_e" if "max_abs_e" in names else names[0])
     if metric not in names:
