@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
@@ -267,8 +268,26 @@ def _lab_sampled_lines(sc) -> list[str]:  # type: ignore[no-untyped-def]
              f"dominant pole at {f:.0f} Hz; see `ehpy linearize {name} --loop closed --at T`")]
 
 
+class UsageError(Exception):
+    """What argparse refuses (a non-number for an integer option, an unknown option, a missing
+    value): main() prints it as the one line every other error is."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse without its usage block on an error (``--help`` still shows it); subcommands
+    share the class."""
+
+    def error(self, message: str) -> NoReturn:
+        hint = ""
+        opt = message.removeprefix("argument ").split(":", 1)[0].split("/")[0]
+        if "expected one argument" in message and opt.startswith("--"):
+            # "--freqs -1,5": a value starting with "-" reads as an option; "--freqs=-1,5" passes it
+            hint = f" (a value starting with '-' is written {opt}=VALUE)"
+        raise UsageError(f"{self.prog}: {message}{hint}; see {self.prog} --help")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ehpy", description="Electro-hydraulic servo and circuit simulation.")
+    p = _Parser(prog="ehpy", description="Electro-hydraulic servo and circuit simulation.")
     p.add_argument("--version", action="version", version=_version())
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -374,7 +393,11 @@ def _install_signal_handlers() -> dict[int, object]:
 def main(argv: list[str] | None = None) -> int:
     import warnings
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as e:
+        print(f"ehpy: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     old = _install_signal_handlers()
     try:
         with warnings.catch_warnings():

@@ -8,6 +8,7 @@ rest, flattens it for the core and knows its keys.
 from __future__ import annotations
 
 import copy
+import os
 import warnings
 from collections.abc import Mapping
 from importlib import resources
@@ -322,6 +323,37 @@ class Scenario:
         if cached is None:
             cached = self.__dict__["_toml"] = dumps_toml(self.resolved)
         return cached
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the scenario to a TOML file, every key written out (:meth:`to_toml`).
+
+        The file appears complete or not at all (written under a temporary name, then renamed),
+        as :meth:`ehpy.Result.save` writes a run.
+
+        Parameters
+        ----------
+        path : str or path
+            The file to write; it must end in ``.toml``.
+
+        Raises
+        ------
+        ValueError
+            For another suffix.
+
+        Examples
+        --------
+        >>> import pathlib, tempfile
+        >>> f = pathlib.Path(tempfile.mkdtemp()) / "heavy.toml"
+        >>> ehpy.Scenario.builtin("paper").replace(**{"plant.m": 30.0}).save(f)
+        >>> ehpy.Scenario.load(f).get("plant.m"), ehpy.Scenario.load(f).get("controller.model.m")
+        (30.0, 10.0)
+        """
+        from .result import atomic_write
+        p = Path(path)
+        if p.suffix != ".toml":
+            raise ValueError(f"{path}: a scenario is written as TOML; give a file ending in .toml")
+        text = self.to_toml()
+        atomic_write(p, lambda tmp: Path(tmp).write_text(text))
 
     def core_args(self) -> Any:
         """The flattened form the core takes (computed once: treat a Scenario as immutable)."""

@@ -251,7 +251,12 @@ def _parse_study(raw: Mapping[str, Any], source: str, base_dir: Path, name: str)
         if k not in TOP_KEYS:
             raise ScenarioError(source, k, raw[k], "unknown key; allowed: " + ", ".join(TOP_KEYS))
     # scenario
-    sarg = raw.get("scenario", "paper")
+    if "scenario" not in raw:
+        # an empty (or comment-only) file would otherwise run a default study of the paper
+        what = "the file is empty" if not raw else "the file sets " + ", ".join(raw)
+        raise ScenarioError(source, "", "", f"missing key scenario: a study names its scenario, e.g. scenario = "
+                            f"\"paper\" (a built-in name) or a file path ({what}; docs/studies.md)")
+    sarg = raw["scenario"]
     if not isinstance(sarg, str) or not sarg:
         raise ScenarioError(source, "scenario", sarg, "must be a built-in scenario name or a file path")
     cand = Path(sarg) if Path(sarg).is_absolute() else base_dir / sarg

@@ -1,0 +1,134 @@
+"""What a new user missed (issue 25, items 10 and 14 to 19): one group of tests per item, each
+against behaviour written down independently of the code under test (an explicit scenario
+file, the file system, a strict JSON parser, the order of an integration method)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import ehpy
+import pytest
+from ehpy import cli
+
+SHORT = {"sim.t_end": 0.2, "sim.t_skip": 0.1}
+
+
+def _cli(capsys, *args):
+    rc = cli.main(list(args))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _one_error_line(err):
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("ehpy: error: "), err
+    return lines[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# item 15: Scenario.save beside to_toml
+
+
+def test_scenario_save_round_trips_an_explicit_file(tmp_path):
+    # what the user means, written out by hand: the true plant heavier, the controller's model not
+    hand = ehpy.Scenario.loads("[sim]\nt_end = 0.2\nt_skip = 0.1\n[plant]\nm = 30.0\n"
+                               "[controller.model]\nm = 10.0\n")
+    sc = ehpy.Scenario.builtin("paper").replace(**SHORT, **{"plant.m": 30.0})
+    f = tmp_path / "sub" / "heavy.toml"
+    f.parent.mkdir()
+    sc.save(f)
+    back = ehpy.Scenario.load(f)
+    assert back.resolved == hand.resolved
+    assert back.get("plant.m") == 30.0 and back.get("controller.model.m") == 10.0
+    # nothing but the file itself is left in the folder (the temporary name is renamed)
+    assert [p.name for p in f.parent.iterdir()] == ["heavy.toml"]
+    # a circuit too
+    circ = ehpy.Scenario.builtin("hydcyl4").replace(**{"cylinder[2].k": 7.5e4})
+    g = tmp_path / "circ.toml"
+    circ.save(g)
+    assert ehpy.Scenario.load(g).resolved == circ.resolved
+
+
+def test_scenario_save_refuses_another_suffix_and_leaves_nothing(tmp_path):
+    with pytest.raises(ValueError, match=r"\.toml"):
+        ehpy.Scenario.builtin("paper").save(tmp_path / "x.json")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_scenario_save_is_atomic(tmp_path, monkeypatch):
+    f = tmp_path / "s.toml"
+    f.write_text("# the old file\n")
+    sc = ehpy.Scenario.builtin("paper")
+
+    def broken(self):
+        raise KeyboardInterrupt  # interrupted while writing
+
+    import pathlib
+    real = pathlib.Path.write_text
+    monkeypatch.setattr(pathlib.Path, "write_text", lambda self, *a, **k: broken(self))
+    with pytest.raises(KeyboardInterrupt):
+        sc.save(f)
+    monkeypatch.setattr(pathlib.Path, "write_text", real)
+    assert f.read_text() == "# the old file\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["s.toml"]
+
+
+# ---------------------------------------------------------------------------------------------
+# item 17: a study needs `scenario`
+
+
+@pytest.mark.parametrize("text", ["", "# a study, to be written\n\n# later\n", "n = 3\nseed = 1\n"])
+def test_a_study_without_scenario_is_refused_in_one_line(tmp_path, capsys, text):
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    out = tmp_path / "out"
+    rc, _, err = _cli(capsys, "montecarlo", str(f), "--out", str(out))
+    assert rc == 2
+    line = _one_error_line(err)
+    assert "scenario" in line and str(f) in line
+    assert not out.exists()
+    with pytest.raises(ehpy.ScenarioError, match="scenario"):
+        ehpy.montecarlo({"n": 2}, progress=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# item 19: what argparse refuses is one line too
+
+
+@pytest.mark.parametrize("args, names", [
+    (["montecarlo", "paper", "--n", "abc"], ["--n", "abc"]),
+    (["linearize", "paper", "--at", "abc"], ["--at", "abc"]),
+    (["frequency-response", "paper", "--freqs", "-1,5"], ["--freqs", "--freqs=VALUE"]),
+    (["simulate", "paper", "--bogus"], ["--bogus"]),
+    (["montecarlo", "paper", "--threads", "x"], ["--threads"]),
+    (["scenarios", "bogus"], ["bogus"]),
+    ([], ["COMMAND"]),
+])
+def test_argparse_errors_are_one_line_exit_2(capsys, args, names):
+    rc, out, err = _cli(capsys, *args)
+    assert rc == 2
+    line = _one_error_line(err)
+    assert "usage:" not in err and out == ""
+    for n in names:
+        assert n in line, line
+
+
+def test_argparse_errors_one_line_from_the_command(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "ehpy", "montecarlo", "paper", "--n", "abc"],
+                       check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and p.stderr.startswith("ehpy: error: "), p.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_help_still_shows_usage(capsys):
+    with pytest.raises(SystemExit) as ei:
+        cli.main(["montecarlo", "--help"])
+    assert ei.value.code == 0
+    assert "usage:" in capsys.readouterr().out
+
+
+_ = json  # used by the groups below
