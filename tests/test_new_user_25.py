@@ -132,3 +132,72 @@ def test_help_still_shows_usage(capsys):
 
 
 _ = json  # used by the groups below
+
+
+# ---------------------------------------------------------------------------------------------
+# item 18: sensitivity and tune without out write nothing, as montecarlo(out=None)
+
+SENS_STUDY = """scenario = "paper"
+n = 4
+seed = 3
+controllers = ["backstepping-dob"]
+[set]
+"sim.t_end" = 0.2
+"sim.t_skip" = 0.1
+[vary]
+"plant.m" = { dist = "uniform", low = 8.0, high = 12.0 }
+"plant.kv" = { dist = "uniform", rel = 0.2 }
+[sensitivity]
+method = "morris"
+metrics = ["rmse_e"]
+[output]
+envelope = 0
+"""
+
+TUNE_STUDY = {
+    "scenario": "paper", "n": 4, "seed": 5, "sampler": "lhs", "controllers": ["backstepping-dob"],
+    "set": {"sim.t_end": 0.2, "sim.t_skip": 0.1},
+    "vary": {"plant.m": {"dist": "uniform", "low": 5.0, "high": 30.0}},
+    "tune": {"keys": {"controller.k1": [50.0, 2000.0], "controller.k3": [20.0, 1000.0]},
+             "objective": {"metric": "rmse_e", "stat": "p95"}, "budget": 12, "popsize": 6, "validate": 4},
+}
+
+
+@pytest.fixture
+def bare_cwd(tmp_path, monkeypatch):
+    """An empty working folder and an empty temporary folder, to see what a call leaves behind."""
+    import tempfile
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    monkeypatch.chdir(work)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    return work, tmp
+
+
+def test_sensitivity_without_out_writes_nothing_and_runs_twice(bare_cwd, tmp_path):
+    work, tmp = bare_cwd
+    (work / "x.toml").write_text(SENS_STUDY)
+    t1 = ehpy.sensitivity("x.toml", progress=False)
+    t2 = ehpy.sensitivity("x.toml", progress=False)  # a second call must not find the first's folder
+    assert sorted(p.name for p in work.iterdir()) == ["x.toml"]
+    assert list(tmp.iterdir()) == []
+    assert set(t1["key"]) == {"plant.m", "plant.kv"} and (t1["failed"] == 0).all()
+    assert t1.equals(t2)
+    # the same table as a run that writes its files
+    t3 = ehpy.sensitivity("x.toml", tmp_path / "written", progress=False)
+    assert t1.equals(t3) and (tmp_path / "written" / "sensitivity.parquet").is_file()
+    with pytest.raises(ehpy.ScenarioError, match="resume"):
+        ehpy.sensitivity("x.toml", progress=False, resume=True)
+
+
+def test_tune_without_out_writes_nothing_and_runs_twice(bare_cwd):
+    work, tmp = bare_cwd
+    r1 = ehpy.tune(TUNE_STUDY, progress=False)
+    r2 = ehpy.tune(TUNE_STUDY, progress=False)
+    assert list(work.iterdir()) == [] and list(tmp.iterdir()) == []
+    assert r1.out is None and r1.plots == []
+    assert r1.data["complete"] and r1.data["evaluations"] == 12 and r1.validation["n"] == 4
+    assert r1.best == r2.best  # the same seed, the same tuning
+    with pytest.raises(ehpy.ScenarioError, match="resume"):
+        ehpy.tune(TUNE_STUDY, progress=False, resume=True)

@@ -103,7 +103,9 @@ def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bo
         A finished study with a ``[sensitivity]`` table (its indices come from its metric
         table), or anything :func:`montecarlo` takes: the study then runs first.
     out : str or path, optional
-        Where the study runs (default ``ehpy-results/montecarlo-NAME``).
+        Where the study runs and its files are written (``sensitivity.parquet`` beside the
+        study's). None (the default) writes nothing, as :func:`montecarlo` with ``out=None``: the
+        study runs in a temporary directory, removed before returning.
     client : distributed.Client or str, optional
         A Dask client or scheduler address for the runs.
     progress : bool, default True
@@ -111,7 +113,7 @@ def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bo
     threads : int, optional
         Threads per process (default: all cores).
     resume : bool, default False
-        Complete an interrupted study in ``out``.
+        Complete an interrupted study in ``out`` (needs ``out``).
     chunk_size : int, optional
         Samples per chunk.
     **table
@@ -126,7 +128,7 @@ def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bo
     Raises
     ------
     ScenarioError
-        For an invalid study or ``[sensitivity]`` table.
+        For an invalid study or ``[sensitivity]`` table, or ``resume`` without ``out``.
 
     See Also
     --------
@@ -153,9 +155,12 @@ def tune(study: Any, out: Any = None, *, resume: bool = False, threads: int | No
         as a dict.
     out : str or path, optional
         The output directory: ``tune.json`` (every evaluation, so a tuning can resume),
-        ``convergence.png`` and ``ecdf.png`` (default ``ehpy-results/tune-NAME``).
+        ``convergence.png`` and ``ecdf.png``. None (the default) writes nothing, as
+        :func:`montecarlo` with ``out=None``: the result holds tune.json's contents in ``data``
+        (``out`` is None; no figures are drawn). ``ehpy tune`` writes to
+        ``ehpy-results/tune-NAME`` unless given ``--out``.
     resume : bool, default False
-        Continue a tuning saved in ``out``.
+        Continue a tuning saved in ``out`` (needs ``out``).
     threads : int, optional
         Threads (default: all cores).
     progress : bool, default True
@@ -172,7 +177,8 @@ def tune(study: Any, out: Any = None, *, resume: bool = False, threads: int | No
     Raises
     ------
     ScenarioError
-        For an invalid study or ``[tune]`` table, or an ``out`` holding another tuning.
+        For an invalid study or ``[tune]`` table, an ``out`` holding another tuning, or
+        ``resume`` without ``out``.
 
     See Also
     --------
@@ -184,4 +190,13 @@ def tune(study: Any, out: Any = None, *, resume: bool = False, threads: int | No
     >>> res.best  # doctest: +SKIP
     """
     from .study.tuning import tune as run
+    if out is None:
+        if resume:
+            raise ScenarioError("tune", "resume", True, "continues a tuning saved in out; give out=DIR")
+        import tempfile
+        from pathlib import Path
+        with tempfile.TemporaryDirectory(prefix="ehpy-tune-") as tmp:
+            res = run(study, Path(tmp) / "tune", threads=threads, progress=progress, plots=False)
+        res.out, res.plots = None, []
+        return res
     return run(study, out, resume=resume, threads=threads, progress=progress, plots=plots)

@@ -361,7 +361,8 @@ def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bo
     ``study`` is a finished :class:`ehpy.study.Study` with ``[sensitivity]`` (its indices are
     computed from its metric table), or anything :func:`ehpy.montecarlo` takes (a file, a built-in
     study name, a dict): the study runs (to ``out``) and its indices are returned. Keyword
-    arguments beyond the run's (``method=``, ``metrics=``, …) set ``[sensitivity]`` keys."""
+    arguments beyond the run's (``method=``, ``metrics=``, …) set ``[sensitivity]`` keys. Without
+    ``out`` nothing is written."""
     from .. import study as study_mod
     if isinstance(study, study_mod.Study):
         if table:
@@ -377,9 +378,18 @@ def sensitivity(study: Any, out: Any = None, *, client: Any = None, progress: bo
             spec.name = Path(os.fspath(study)).stem
     else:
         spec = study
+    import pandas as pd
+    if out is None:  # as montecarlo(out=None): nothing written, the table read before its folder goes
+        if resume:
+            raise ScenarioError(spec.source, "resume", True, "completes a study in out; give out=DIR")
+        import dataclasses
+        import tempfile
+        with tempfile.TemporaryDirectory(prefix="ehpy-sensitivity-") as tmp:
+            st = study_mod.run_study(dataclasses.replace(spec, plots=False), out=Path(tmp) / "study", client=client,
+                                     progress=progress, threads=threads, chunk_size=chunk_size)
+            return pd.read_parquet(Path(st.out.dir) / "sensitivity.parquet")
     st = study_mod.run_study(spec, out=out, client=client, progress=progress, threads=threads, resume=resume,
                              chunk_size=chunk_size)
-    import pandas as pd
     return pd.read_parquet(Path(st.out.dir) / "sensitivity.parquet")
 
 
