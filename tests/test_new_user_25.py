@@ -201,3 +201,79 @@ def test_tune_without_out_writes_nothing_and_runs_twice(bare_cwd):
     assert r1.best == r2.best  # the same seed, the same tuning
     with pytest.raises(ehpy.ScenarioError, match="resume"):
         ehpy.tune(TUNE_STUDY, progress=False, resume=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# item 16: tune.json, fit.json and frequency_response.json are strict JSON: null, and why
+
+
+def _strict(path):
+    """The file read by a parser that refuses NaN and Infinity, as strict JSON parsers do."""
+    def refuse(c):
+        raise ValueError(f"{path.name}: bare {c} is not JSON")
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def _nulls(d, path=""):
+    """The paths (list items as []) of every null number in d."""
+    out = set()
+    if isinstance(d, dict):
+        for k, v in d.items():
+            if path or k != "nulls":
+                out |= _nulls(v, f"{path}.{k}" if path else k)
+    elif isinstance(d, list):
+        for v in d:
+            out |= _nulls(v, path + "[]")
+    elif d is None:
+        out.add(path)
+    return out
+
+
+def test_frequency_response_json_has_null_and_why_for_failed_runs(tmp_path):
+    # 0.5 m of reference is beyond the stroke: those runs fail (status 1), their gain is not a number
+    fr = ehpy.frequency_response("paper", [5.0, 20.0], [1e-4, 0.5], t_settle=0.05)
+    assert (fr.status[1] != 0).all() and (fr.status[0] == 0).all()
+    fr.save(tmp_path)
+    d = _strict(tmp_path / "frequency_response.json")
+    failed = [r for r in d["rows"] if r["status"] != 0]
+    assert len(failed) == 2 and all(r["gain_db"] is None and r["phase_deg"] is None for r in failed)
+    assert all(isinstance(r["gain_db"], float) for r in d["rows"] if r["status"] == 0)
+    assert "rows[].gain_db" in d["nulls"] and "status" in d["nulls"]["rows[].gain_db"]
+    # every field written null is explained
+    assert {p for p in _nulls(d) if not p.startswith("notes")} <= set(d["nulls"])
+
+
+def test_fit_json_has_null_and_why_for_unidentifiable_keys(tmp_path):
+    # a constant u moves nothing: neither key can be told from these data
+    import numpy as np
+    t = np.arange(1001) * 1e-4
+    sc = ehpy.Scenario.builtin("paper").replace(**{"disturbance.offset": 0.0, "disturbance.amplitude": 0.0})
+    res = ehpy.fit({"t": t, "u": np.zeros_like(t), "y": np.zeros_like(t)}, sc, ["plant.kv", "plant.b"],
+                   max_nfev=5)
+    assert not all(np.isfinite(list(res.std_errors.values())))
+    res.save(tmp_path)
+    d = _strict(tmp_path / "fit.json")
+    assert d["std_errors"]["plant.kv"] is None
+    why = d["nulls"]["std_errors.plant.kv"]
+    assert "identifiable" in why
+    assert _nulls(d) <= set(d["nulls"])
+
+
+def test_tune_json_has_null_and_why_for_an_infinite_objective(tmp_path, capsys):
+    # the scenario's own gains (k1 = 1e6, outside the tuned range) make every run diverge:
+    # their statistic is infinite; the candidates in [50, 2000] are fine
+    d = {**TUNE_STUDY, "set": {**TUNE_STUDY["set"], "controller.k1": 1e6}}
+    r = ehpy.tune(d, tmp_path / "t", progress=False, plots=False)
+    assert r.data["baseline_objective"] == float("inf") and r.data["feasible"]
+    got = _strict(tmp_path / "t" / "tune.json")
+    assert got["baseline_objective"] is None and "infinite" in got["nulls"]["baseline_objective"]
+    assert _nulls(got) - {"stop"} <= set(got["nulls"])  # every null is explained
+    # a resumed tuning reads its nulls back, says them, and writes strict JSON again
+    from ehpy._toml import dumps
+    f = tmp_path / "t.toml"
+    f.write_text(dumps(d))
+    rc, out, err = _cli(capsys, "tune", str(f), "--out", str(tmp_path / "t"), "--resume")
+    assert rc == 0, err
+    assert "own gains inf" in out
+    again = _strict(tmp_path / "t" / "tune.json")
+    assert again["baseline_objective"] is None and "baseline_objective" in again["nulls"]

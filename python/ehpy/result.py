@@ -42,6 +42,41 @@ def atomic_write(path: str | os.PathLike[str], write: Any, suffix: str = "") -> 
         raise
 
 
+def strict_json(data: Mapping[str, Any], why: Mapping[str, str], indent: int | None = 1) -> str:
+    """``data`` as JSON that strict parsers read: every NaN or infinity is written ``null``, and a
+    top-level ``"nulls"`` object says, per value written null (its path, list items as ``[]``:
+    ``history[].gen_best``), why. The reason is that of the longest field of ``why`` the path
+    starts with, else "not a finite number"; a None already in ``data`` is explained too when
+    ``why`` names its field."""
+    import json
+    import math
+    nulls: dict[str, str] = {}
+
+    def reason(path: str, x: float) -> str:
+        hits = [k for k in why if path == k or path.startswith((k + ".", k + "["))]
+        return why[max(hits, key=len)] if hits else f"not a finite number ({x})"
+
+    def clean(x: Any, path: str) -> Any:
+        if isinstance(x, Mapping):
+            return {k: clean(v, f"{path}.{k}" if path else str(k)) for k, v in x.items()
+                    if path or k != "nulls"}  # a "nulls" read back (a resumed file) is rebuilt here
+        if isinstance(x, (list, tuple, np.ndarray)):
+            return [clean(v, path + "[]") for v in x]
+        if isinstance(x, np.generic):
+            x = x.item()
+        if isinstance(x, float) and not math.isfinite(x):
+            nulls.setdefault(path, reason(path, x))
+            return None
+        if x is None and any(path == k or path.startswith((k + ".", k + "[")) for k in why):
+            nulls.setdefault(path, reason(path, math.nan))  # a null the caller wrote, for the same reason
+        return x
+
+    out = clean(data, "")
+    if nulls:
+        out["nulls"] = nulls
+    return json.dumps(out, indent=indent, allow_nan=False)
+
+
 class Result:
     """One simulated run, as :func:`ehpy.simulate` returns it.
 

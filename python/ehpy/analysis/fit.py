@@ -6,7 +6,6 @@ is one batch of P + 1 runs per iteration. See ``docs/linear.md``.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -26,6 +25,13 @@ REL_STEP = 1e-6
 MIN_SAMPLES, PER_PARAMETER = 20, 10
 #: Keys that cannot be fitted from an open-loop replay.
 _NOT_FITTED = ("sim.", "controller.", "reference.", "noise.")
+
+
+# why a value of fit.json can be null (strict JSON has no NaN or Infinity)
+FIT_NULLS = {"std_errors": "unbounded: the key is not identifiable from these data (J^T J is singular, e.g. "
+                           "under a constant u); see notes",
+             "rms_residual": "the replay at the estimates failed",
+             "cost": "the replay at the estimates failed"}
 
 
 @dataclass
@@ -55,11 +61,12 @@ class FitResult:
 
     def save(self, out_dir: str | os.PathLike[str]) -> list[Path]:
         """Writes ``fit.json`` and ``fit.png`` to ``out_dir``."""
-        from ..result import atomic_write
+        from ..result import atomic_write, strict_json
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         pj, pp = d / "fit.json", d / "fit.png"
-        atomic_write(pj, lambda tmp: Path(tmp).write_text(json.dumps(self.to_dict(), indent=1)), ".json")
+        text = strict_json(self.to_dict(), FIT_NULLS)
+        atomic_write(pj, lambda tmp: Path(tmp).write_text(text), ".json")
         self.plot(pp)
         return [pj, pp]
 

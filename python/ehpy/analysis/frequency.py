@@ -8,7 +8,6 @@ the transient. See ``docs/linear.md``.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import sys
@@ -26,6 +25,14 @@ from ..scenario import Scenario
 #: Default frequencies [Hz]: 40 from 1 Hz to 300 Hz (below half the sampling rate of a law).
 DEFAULT_RANGE = (1.0, 300.0)
 DEFAULT_N = 40
+
+
+_FAILED = "the run failed (its status is not 0), so it has no measured response"
+# why a value of frequency_response.json can be null (strict JSON has no NaN or Infinity)
+FREQUENCY_NULLS = {"rows[].gain_db": _FAILED + " (or its measured gain is 0)",
+                   "rows[].phase_deg": _FAILED, "rows[].distortion": _FAILED,
+                   "rows[].linear_gain_db": "the linear model's gain is 0 or not finite at this frequency",
+                   "rows[].linear_phase_deg": "the linear model's phase is not finite at this frequency"}
 
 
 @dataclass
@@ -64,7 +71,7 @@ class FrequencyResponse:
 
     def save(self, out_dir: str | os.PathLike[str]) -> list[Path]:
         """Writes ``frequency_response.csv`` (one row per run) and ``frequency_response.json``."""
-        from ..result import atomic_write
+        from ..result import atomic_write, strict_json
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         rows = self.rows()
@@ -79,7 +86,8 @@ class FrequencyResponse:
                 "rows": rows}
         p1, p2 = d / "frequency_response.csv", d / "frequency_response.json"
         atomic_write(p1, write_csv, ".csv")
-        atomic_write(p2, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1, allow_nan=True)), ".json")
+        text = strict_json(meta, FREQUENCY_NULLS)
+        atomic_write(p2, lambda tmp: Path(tmp).write_text(text), ".json")
         return [p1, p2]
 
     def plot(self, path: str | os.PathLike[str], title: str = "") -> None:

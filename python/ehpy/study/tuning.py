@@ -61,7 +61,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ScenarioError
-from ..result import atomic_write
+from ..result import atomic_write, strict_json
 from .spec import CONTROLLERS
 
 STATS = ("mean", "p50", "p95", "max", "cvar90")
@@ -383,8 +383,23 @@ def default_out(ts: TuneSpec) -> Path:
     return Path("ehpy-results") / f"tune-{ts.study.name}"
 
 
+_INFINITE = ("infinite: too many of the candidate's runs failed (a failed run counts as infinite in the "
+             "statistic) for the statistic to be finite")
+# why a value of tune.json can be null (strict JSON has no NaN or Infinity)
+NULLS = {"baseline_objective": "the scenario's own gains' statistic is " + _INFINITE,
+         "objective": "no candidate was feasible, and the least infeasible one's statistic is " + _INFINITE,
+         "history[].gen_best": "every candidate of the generation has a statistic that is " + _INFINITE,
+         "history[].gen_median": "the generation's median statistic is " + _INFINITE,
+         "history[].best": "no feasible candidate so far",
+         "history[].objective": "the candidate's statistic is " + _INFINITE,
+         "validation.tuned": "the tuned gains' statistic on the fresh samples is " + _INFINITE,
+         "validation.baseline": "the scenario's own gains' statistic on the fresh samples is " + _INFINITE,
+         "validation.stats": "the statistic is " + _INFINITE,
+         "validation.constraints": "every run failed, so the constraint's metric has no value"}
+
+
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
-    text = json.dumps(data, indent=1, allow_nan=True)
+    text = strict_json(data, NULLS)
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
@@ -637,8 +652,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     t = d["target"]
     print(f"best ({'feasible' if d['feasible'] else 'NOT feasible'}): "
           + ", ".join(f"{k} = {v:.6g}" for k, v in d["best"].items()))
-    print(f"training {t['stat']} of {t['metric']}: {d['objective']:.6g} (scenario's own gains "
-          f"{d['baseline_objective']:.6g})")
+    def g(x: Any) -> str:  # a resumed tune.json holds null for an infinite statistic
+        return "inf (failures)" if x is None or not math.isfinite(x) else f"{x:.6g}"
+    print(f"training {t['stat']} of {t['metric']}: {g(d['objective'])} (scenario's own gains "
+          f"{g(d['baseline_objective'])})")
     v = d.get("validation")
     if v:
         def f(x: Any) -> str:
