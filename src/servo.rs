@@ -141,6 +141,67 @@ fn servo_guidance<'py>(
     guidance_dict(py, &ehcore::solve::guidance::servo_guidance(&c))
 }
 
+/// The step-size verdict each run of a batch would get alone (overrides as
+/// `simulate_servo_batch` takes them), on `threads` threads without the GIL: per run the verdict
+/// (0 ok, 1 inaccurate, 2 unstable, -1 values the run refuses) and the limit dt [s] of its
+/// method (inf: none; NaN for refused values).
+#[pyfunction]
+#[pyo3(signature = (numbers, texts, tables, keys, values, threads=None))]
+fn servo_guidance_batch<'py>(
+    py: Python<'py>,
+    numbers: &Bound<'py, PyDict>,
+    texts: &Bound<'py, PyDict>,
+    tables: &Bound<'py, PyDict>,
+    keys: Vec<String>,
+    values: PyReadonlyArray2<'py, f64>,
+    threads: Option<usize>,
+) -> PyResult<(Bound<'py, PyArray1<i8>>, Bound<'py, PyArray1<f64>>)> {
+    use ehcore::solve::guidance::Verdict;
+    use rayon::prelude::*;
+    let base = servo_config(numbers, texts, tables)?;
+    let (n, vals) = batch_values(&values, keys.len())?;
+    let pool = pool(threads)?;
+    let k = keys.len();
+    let one = |i: usize| -> (i8, f64) {
+        let mut c = base.clone();
+        for (j, key) in keys.iter().enumerate() {
+            if c.set(key, vals[i * k + j]).is_err() {
+                return (-1, f64::NAN);
+            }
+        }
+        if c.validate().is_err() {
+            return (-1, f64::NAN);
+        }
+        let g = ehcore::solve::guidance::servo_guidance(&c);
+        let v = match g.verdict {
+            Verdict::Ok => 0,
+            Verdict::Inaccurate => 1,
+            Verdict::Unstable => 2,
+        };
+        (v, g.limit(g.method).dt_max)
+    };
+    // detached: a long batch of sampled loops (milliseconds a run) still answers Ctrl-C
+    let out: Vec<(i8, f64)> = run_detached(py, None, n == 1, |cancel, _done| {
+        pool.install(|| {
+            (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+                        (-1, f64::NAN)
+                    } else {
+                        one(i)
+                    }
+                })
+                .collect()
+        })
+    })?;
+    let (verdicts, limits): (Vec<i8>, Vec<f64>) = out.into_iter().unzip();
+    Ok((
+        PyArray1::from_vec(py, verdicts),
+        PyArray1::from_vec(py, limits),
+    ))
+}
+
 /// The servo's numeric keys: (key, default, lower, lower_inclusive, upper, kind) with kind
 /// "float" or "int"; lower = -inf when unbounded. The bounds are those `validate_servo` and the
 /// setters enforce on a key alone.
@@ -167,6 +228,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(validate_servo, m)?)?;
     m.add_function(wrap_pyfunction!(simulate_servo_batch, m)?)?;
     m.add_function(wrap_pyfunction!(servo_guidance, m)?)?;
+    m.add_function(wrap_pyfunction!(servo_guidance_batch, m)?)?;
     m.add_function(wrap_pyfunction!(servo_schema, m)?)?;
     Ok(())
 }

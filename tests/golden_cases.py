@@ -8,6 +8,8 @@ import ehpy
 import numpy as np
 
 KEEP_EVERY = 20  # saved samples kept in the files (every 20th keeps them small)
+# each run's step-size verdict beside the metrics, added after the golden files were written
+STEP_COLUMNS = ("dt_over_limit", "dt_limit")
 
 
 def _servo(**over: object) -> Callable[[], dict[str, np.ndarray]]:
@@ -43,7 +45,8 @@ def _noisy_batch() -> dict[str, np.ndarray]:
     n = 20
     ov = {"plant.beta_e": np.linspace(1.2e9, 2.4e9, n), "plant.m": np.linspace(5.0, 30.0, n)}
     b = ehpy.simulate_batch(sc, ov, keep="trajectories", threads=2, first_index=3)
-    out = {"metrics_" + name: np.asarray(b.metrics[name], dtype=np.float64) for name in b.metrics.dtype.names}
+    out = {"metrics_" + name: np.asarray(b.metrics[name], dtype=np.float64) for name in b.metrics.dtype.names
+           if name not in STEP_COLUMNS}
     for k in ("x1", "u", "d_hat"):
         out["traj_" + k] = np.asarray(b[k])[:, ::KEEP_EVERY]
     return out
@@ -54,7 +57,8 @@ def _circuit_batch() -> dict[str, np.ndarray]:
     n = 6
     ov = {"pump.c2": np.linspace(2e-9, 4e-9, n), "cylinder[2].k": np.linspace(1e4, 2e4, n)}
     b = ehpy.simulate_batch(sc, ov, keep="metrics", threads=2)
-    return {"metrics_" + name: np.asarray(b.metrics[name], dtype=np.float64) for name in b.metrics.dtype.names}
+    return {"metrics_" + name: np.asarray(b.metrics[name], dtype=np.float64) for name in b.metrics.dtype.names
+            if name not in STEP_COLUMNS}
 
 
 CASES: dict[str, Callable[[], dict[str, np.ndarray]]] = {

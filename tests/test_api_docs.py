@@ -15,7 +15,7 @@ API = [
     "ehpy.Scenario.from_arg", "ehpy.Scenario.replace", "ehpy.Scenario.get", "ehpy.Scenario.to_toml",
     "ehpy.Scenario.save",
     "ehpy.simulate", "ehpy.simulate_batch", "ehpy.montecarlo", "ehpy.sensitivity", "ehpy.tune",
-    "ehpy.linearize", "ehpy.frequency_response", "ehpy.fit",
+    "ehpy.linearize", "ehpy.frequency_response", "ehpy.fit", "ehpy.convergence",
     "ehpy.Result", "ehpy.Result.status_text", "ehpy.Result.save", "ehpy.Result.to_pandas",
     "ehpy.Result.to_xarray", "ehpy.BatchResult", "ehpy.BatchResult.status", "ehpy.BatchResult.to_pandas",
     "ehpy.BatchResult.to_xarray", "ehpy.ScenarioError",

@@ -291,9 +291,9 @@ def test_force_key_and_batches():
         b = ehpy.simulate_batch(sc, {"plant.m": np.array([10.0, 12.0])})
     assert np.all(b.status != 0)
     # a stable base whose second run crosses the limit (βe ×1e4: ω_h ≈ 1.6e5 rad/s, RK4 needs
-    # dt < 1.7e-5) runs without a warning, and that run alone fails
+    # dt < 1.7e-5): that run alone fails, is marked by its own verdict, and the batch warns once
     base = PAPER.replace(**{"sim.t_end": 0.5, "sim.t_skip": 0.1, "sim.dt": 5e-5})
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", guidance.StepSizeWarning)
+    with pytest.warns(guidance.StepSizeWarning, match="1 of 2 runs are beyond their own step-size limit"):
         b = ehpy.simulate_batch(base, {"plant.beta_e": np.array([1.8e9, 1.8e13])})
     assert b.status[0] == 0 and b.status[1] != 0
+    assert b["dt_over_limit"].tolist() == [0.0, 1.0]

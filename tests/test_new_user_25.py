@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import ehpy
+import numpy as np
 import pytest
 from ehpy import cli
 
@@ -131,8 +132,6 @@ def test_help_still_shows_usage(capsys):
     assert "usage:" in capsys.readouterr().out
 
 
-_ = json  # used by the groups below
-
 
 # ---------------------------------------------------------------------------------------------
 # item 18: sensitivity and tune without out write nothing, as montecarlo(out=None)
@@ -245,7 +244,6 @@ def test_frequency_response_json_has_null_and_why_for_failed_runs(tmp_path):
 
 def test_fit_json_has_null_and_why_for_unidentifiable_keys(tmp_path):
     # a constant u moves nothing: neither key can be told from these data
-    import numpy as np
     t = np.arange(1001) * 1e-4
     sc = ehpy.Scenario.builtin("paper").replace(**{"disturbance.offset": 0.0, "disturbance.amplitude": 0.0})
     res = ehpy.fit({"t": t, "u": np.zeros_like(t), "y": np.zeros_like(t)}, sc, ["plant.kv", "plant.b"],
@@ -277,3 +275,192 @@ def test_tune_json_has_null_and_why_for_an_infinite_objective(tmp_path, capsys):
     assert "own gains inf" in out
     again = _strict(tmp_path / "t" / "tune.json")
     assert again["baseline_objective"] is None and "baseline_objective" in again["nulls"]
+
+
+# ---------------------------------------------------------------------------------------------
+# item 10: every run of a batch or a study carries its own step-size verdict
+
+
+def _refused_alone(sc):
+    """Whether ehpy.simulate refuses the scenario for its step size (the single run's rule)."""
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            ehpy.guidance.enforce(sc)
+        except ehpy.ScenarioError:
+            return True
+    return False
+
+
+def test_batch_marks_each_run_by_its_own_verdict_and_warns_once():
+    import warnings
+
+    # βe ×1e4 stiffens the oil column and the loop: beyond RK4 at 5e-5 s
+    base = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.2, "sim.t_skip": 0.1, "sim.dt": 5e-5})
+    betas = np.array([1.8e9, 1.8e13, 1.8e9, 3.0e13])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        b = ehpy.simulate_batch(base, {"plant.beta_e": betas})
+    step = [w for w in caught if issubclass(w.category, ehpy.guidance.StepSizeWarning)]
+    assert len(step) == 1, [str(w.message) for w in caught]
+    msg = str(step[0].message)
+    assert "2 of 4 runs" in msg and "run 1" in msg and "dt_over_limit" in msg
+    want = [_refused_alone(base.replace(**{"plant.beta_e": v})) for v in betas]
+    assert b["dt_over_limit"].tolist() == [float(x) for x in want] == [0.0, 1.0, 0.0, 1.0]
+    # each run's limit is the one its single run is refused with
+    for i, v in enumerate(betas):
+        assert b["dt_limit"][i] == pytest.approx(ehpy.guidance.check(base.replace(**{"plant.beta_e": v})).limit(),
+                                                 rel=1e-12)
+    assert b["dt_limit"][0] > 5e-5 > b["dt_limit"][1]
+    df = b.to_pandas()
+    assert df.attrs["units"]["dt_limit"] == "s" and "dt_over_limit" in df.attrs["long_names"]
+    # a run whose values are refused is not assessed; sim.force keeps the flag and leaves the warning out
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        b2 = ehpy.simulate_batch(base.replace(**{"sim.force": True}), {"plant.beta_e": np.array([1.8e13, -1.0])})
+    assert not [w for w in caught if issubclass(w.category, ehpy.guidance.StepSizeWarning)]
+    assert b2["dt_over_limit"][0] == 1.0 and np.isnan(b2["dt_over_limit"][1]) and b2.status[1] == 3
+
+
+def test_batch_flag_follows_the_sampled_loop_check():
+    # a sampled law at a period its loop cannot hold: refused alone at a dt far below the limit
+    base = ehpy.Scenario.builtin("paper").replace(**{"sim.t_end": 0.1, "sim.t_skip": 0.05,
+                                                      "sim.control_period": 1e-4})
+    periods = np.array([1e-4, 1e-3, 4e-3])
+    b = ehpy.simulate_batch(base, {"sim.control_period": periods})
+    want = [float(_refused_alone(base.replace(**{"sim.control_period": p}))) for p in periods]
+    assert b["dt_over_limit"].tolist() == want
+    assert 1.0 in want and 0.0 in want
+
+
+def test_circuit_batch_flag_follows_the_single_run():
+    base = ehpy.Scenario.builtin("hydcyl4").replace(**{"sim.t_end": 0.01})
+    k = np.array([5e4, 5e9, 5e4])
+    b = ehpy.simulate_batch(base, {"cylinder[1].k": k})
+    want = [float(_refused_alone(base.replace(**{"cylinder[1].k": v}))) for v in k]
+    assert b["dt_over_limit"].tolist() == want
+    assert want == [0.0, 1.0, 0.0]
+
+
+LAB_STUDY = """scenario = "lab-servo"
+n = 8
+seed = 4
+controllers = ["backstepping-dob"]
+[set]
+"sim.t_end" = 0.05
+"sim.t_skip" = 0.02
+[vary]
+"plant.fs" = { dist = "uniform", low = 0.0, high = 250.0 }
+[output]
+envelope = 0
+plots = false
+"""
+
+
+def test_study_marks_runs_counts_them_in_the_summary_and_warns_once(tmp_path, capsys):
+    import pandas as pd
+    f = tmp_path / "lab.toml"
+    f.write_text(LAB_STUDY)
+    out = tmp_path / "out"
+    rc, _, err = _cli(capsys, "montecarlo", str(f), "--out", str(out))
+    assert rc in (0, 3), err
+    df = pd.read_parquet(out / "metrics.parquet")
+    from ehpy.study import load_study
+    base = load_study(str(f)).scenarios["backstepping-dob"]
+    want = np.array([float(_refused_alone(base.replace(**{"plant.fs": v}))) for v in df["plant.fs"]])
+    np.testing.assert_array_equal(df["dt_over_limit"].to_numpy(), want)
+    k = int(want.sum())
+    assert 0 < k < len(df)  # the study crosses the limit inside its range
+    warn = [ln for ln in err.splitlines() if ln.startswith("ehpy: warning:")]
+    assert len(warn) == 1 and f"{k} of {len(df)} runs" in warn[0], err
+    summary = (out / "summary.md").read_text()
+    assert f"{k} of {len(df)} runs beyond their own stability limit" in summary
+    assert "dt_over_limit" in summary
+
+
+def test_study_of_a_stable_scenario_says_every_run_is_within_its_limit():
+    st = ehpy.montecarlo({"scenario": "paper", "n": 3, "set": SHORT,
+                          "vary": {"plant.m": {"dist": "uniform", "low": 8.0, "high": 12.0}},
+                          "output": {"envelope": 0}}, progress=False)
+    assert st.metrics["dt_over_limit"].tolist() == [0.0, 0.0, 0.0]
+    assert "every run within its own stability limit" in st.summary
+
+
+# ---------------------------------------------------------------------------------------------
+# item 14: the accuracy check of a step
+
+# an open loop with u > 0 throughout: the valve never crosses zero, every right-hand side is smooth
+SMOOTH = """[sim]
+t_end = 0.2
+t_skip = 0.05
+dt = {dt}
+method = "{method}"
+[controller]
+kind = "none"
+u = {{ t = [0.0, 0.2], u = [0.2, 0.6] }}
+"""
+
+
+@pytest.mark.parametrize("method, dt, p, maxima", [("rk4", 1e-4, 4.0, ("max_abs_e", "max_abs_x3_over_ps")),
+                                                   ("implicit", 1e-4, 2.0, ("max_abs_e", "max_abs_x3_over_ps")),
+                                                   ("euler", 2e-6, 1.0, ("max_abs_e",))])
+def test_observed_order_is_the_method_order_on_a_smooth_scenario(method, dt, p, maxima):
+    c = ehpy.convergence(ehpy.Scenario.loads(SMOOTH.format(dt=dt, method=method)))
+    assert c.ok and c.dts.tolist() == [dt, dt / 2, dt / 4] and c.dt_over_limit.tolist() == [0.0, 0.0, 0.0]
+    # the largest |e| and pressure are reached smoothly: they converge at the integrator's order
+    # (RK4 4, the 2-stage SDIRK 2, Euler 1)
+    for m in maxima:
+        assert c.order[m] == pytest.approx(p, abs=0.15 * p), m
+    # the averaged metrics are sums over the steps (a rectangle rule): first order for any method
+    for m in ("rmse_e", "mean_abs_e", "iae", "ise", "rms_u"):
+        assert c.order[m] == pytest.approx(1.0, abs=0.1), m
+
+
+def test_the_change_of_iae_is_the_rectangle_rule_in_closed_form():
+    # iae = h Σ|e_k| over the steps from t_skip to t_end, both included: h (|e(t_skip)| + |e(t_end)|) / 2
+    # above the integral (the trapezoid rule, O(h²)), so halving h changes it by h (|e_a| + |e_b|) / 4
+    sc = ehpy.Scenario.loads(SMOOTH.format(dt=1e-4, method="rk4"))
+    c = ehpy.convergence(sc)
+    r = ehpy.simulate(sc.replace(**{"sim.dt": 2.5e-5}))
+    e = r["e"]
+    ea, eb = abs(e[np.searchsorted(r.t, 0.05 - 1e-12)]), abs(e[-1])
+    d1 = c.values["iae"][0] - c.values["iae"][1]
+    assert d1 == pytest.approx(1e-4 * (ea + eb) / 4, rel=1e-3)
+
+
+def test_convergence_runs_one_batch_for_a_servo(monkeypatch):
+    import sys
+    sim_mod = sys.modules["ehpy.simulate"]
+    calls = []
+    real = sim_mod.simulate_batch
+
+    def counting(*a, **k):
+        calls.append(a[1])
+        return real(*a, **k)
+    monkeypatch.setattr(sim_mod, "simulate_batch", counting)
+    c = ehpy.convergence(ehpy.Scenario.builtin("paper").replace(**SHORT))
+    assert len(calls) == 1 and sorted(calls[0]) == ["sim.dt", "sim.save_every"]
+    every = ehpy.Scenario.builtin("paper").get("sim.save_every")
+    assert calls[0]["sim.save_every"].tolist() == [every, 2.0 * every, 4.0 * every]
+    assert c.ok and "rmse_e" in c.values and "status" not in c.values
+
+
+def test_convergence_of_a_circuit():
+    c = ehpy.convergence(ehpy.Scenario.builtin("hydcyl4").replace(**{"sim.t_end": 0.02}))
+    assert c.ok and c.dts.tolist() == [1e-5, 5e-6, 2.5e-6]
+    assert "max_p1" in c.values and abs(c.change["max_p1"][0]) < 0.05
+
+
+def test_cli_convergence_prints_the_table_and_exit_codes(capsys):
+    rc, out, err = _cli(capsys, "convergence", "paper", "--set", "sim.t_end=0.2", "--set", "sim.t_skip=0.1")
+    assert rc == 0, err
+    assert "order p" in out and "dt/2->dt/4" in out
+    line = next(ln for ln in out.splitlines() if ln.strip().startswith("rmse_e"))
+    assert " m " in line and "%" in line
+    assert "halving dt moves the metrics by up to" in out
+    # a step that diverges: its runs fail, the check says so and exits 3
+    rc, out, err = _cli(capsys, "convergence", "paper", "--set", "sim.t_end=0.2", "--set", "sim.t_skip=0.1",
+                        "--set", "sim.method=euler", "--set", "sim.dt=1e-3", "--set", "sim.force=true")
+    assert rc == 3 and err.startswith("ehpy: status ") and err.count("\n") == 1
+    assert "dt_over_limit = 1" in out

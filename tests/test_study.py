@@ -245,7 +245,8 @@ def test_outputs_and_columns(tmp_path):
         assert (out / f).is_file(), f
     assert not (out / "chunks").exists()
     df = pd.read_parquet(out / "metrics.parquet")
-    assert list(df.columns) == ["sample", "controller", *res.spec.keys, *ehpy._core.SERVO_METRICS, "reason"]
+    assert list(df.columns) == ["sample", "controller", *res.spec.keys, *ehpy._core.SERVO_METRICS, "reason",
+                                "dt_over_limit", "dt_limit"]
     assert list(df["sample"]) == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
     assert list(df["controller"][:2]) == ["backstepping-dob", "backstepping"]
     assert df["status"].dtype == np.int64

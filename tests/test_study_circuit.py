@@ -51,7 +51,8 @@ def test_rows_equal_single_simulate(tmp_path):
     res = run(circ(n=5), tmp_path, threads=2)
     spec, df = res.spec, res.metrics
     one = ehpy.simulate(spec.scenario)
-    assert list(df.columns) == ["sample", "controller", *spec.keys, *one.metrics, "reason"]
+    assert list(df.columns) == ["sample", "controller", *spec.keys, *one.metrics, "reason", "dt_over_limit",
+                                "dt_limit"]
     assert list(df["sample"]) == list(range(5)) and set(df["controller"]) == {"circuit"}
     assert df["status"].dtype == np.int64 and (df["status"] == 0).all()
     for _, row in df.iterrows():

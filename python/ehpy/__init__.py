@@ -14,6 +14,7 @@ from typing import Any
 from ._core import __version__
 from .analysis import fit as _fit_module
 from .analysis import frequency, linear
+from .analysis.convergence import convergence
 from .analysis.fit import fit
 from .analysis.frequency import frequency_response
 from .analysis.linear import linearize
@@ -28,6 +29,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "__version__",
+    "convergence",
     "fit",
     "frequency_response",
     "linearize",

@@ -21,6 +21,7 @@ __all__ = [
     "circuit_guidance",
     "circuit_metric_names",
     "servo_guidance",
+    "servo_guidance_batch",
     "servo_law",
     "servo_loop_matrices",
     "servo_plant_rhs",
@@ -67,6 +68,16 @@ def simulate_servo_batch(
 def servo_guidance(
     numbers: dict[str, float], texts: dict[str, str], tables: dict[str, tuple[list[float], list[float]]]
 ) -> dict[str, Any]: ...
+# per run of a batch (keys and values as simulate_servo_batch takes them): the verdict (0 ok,
+# 1 inaccurate, 2 unstable, -1 refused values) and the limit dt of the run's method (inf: none)
+def servo_guidance_batch(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    keys: list[str],
+    values: npt.NDArray[np.float64],
+    threads: int | None = None,
+) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.float64]]: ...
 
 # --- circuit (docs/model.md, the circuit): src/circuit.rs ---------------------------------------------------------
 CIRCUIT_SCALAR_SIGNALS: list[str]

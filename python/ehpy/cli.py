@@ -331,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
             s.set_defaults(func=_unavailable(name, missing))
             continue
         getattr(module, fn)(sub)
-    for mod in ("linear", "frequency", "fit"):
+    for mod in ("linear", "frequency", "fit", "convergence"):
         __import__(f"ehpy.analysis.{mod}", fromlist=["add_parsers"]).add_parsers(sub)
     return p
 

@@ -18,8 +18,9 @@ that sets it and the ways out (``method = "implicit"``, a smaller dt, or ``sim.f
 
 :func:`ehpy.simulate` calls :func:`enforce` for every single run. :func:`ehpy.simulate_batch`
 does not refuse: a robustness study may cross the limit in some of its runs on purpose, and each
-run reports its own status (a divergence is status 1 with ``t_stop``); it only warns once when
-the base scenario itself is unstable.
+run reports its own status (a divergence is status 1 with ``t_stop``). Each run carries its own
+verdict instead (``dt_over_limit``: 1 where it alone would be refused; ``dt_limit``), computed in
+the core for all runs at once, and the batch warns once when any run is over its limit.
 """
 
 from __future__ import annotations

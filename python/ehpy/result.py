@@ -363,6 +363,17 @@ class BatchResult:
     def __len__(self) -> int:
         return len(self.metrics)
 
+    def add_columns(self, cols: Mapping[str, np.ndarray]) -> None:
+        """Appends float columns to the table (after the metrics): the run's own step-size flag."""
+        old = self.metrics
+        names = [k for k in cols if k not in (old.dtype.names or ())]
+        table = np.empty(len(old), dtype=old.dtype.descr + [(k, "f8") for k in names])
+        for k in old.dtype.names or ():
+            table[k] = old[k]
+        for k, v in cols.items():
+            table[k] = v
+        self.metrics = table
+
     @property
     def status(self) -> np.ndarray:
         """The status code of each run (docs/status.md), an integer array of length N.

@@ -102,8 +102,11 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
     from (``noise.seed``, ``first_index + i``), so a batch split into chunks, each with its own
     ``first_index``, gives the numbers of one batch. No run is refused for its step size (a
     study may cross a stability limit on purpose: such a run reports status 1 and ``t_stop``),
-    and a failing run never fails the batch: it has its own status, and a run whose values are
-    invalid (e.g. a negative ``cylinder[1].k``) status 3 with its reason in ``invalid``.
+    but each carries its own step-size verdict: the table's ``dt_over_limit`` is 1 where the run
+    alone would be refused (it may be wrong even with status 0), 0 where not, NaN where not
+    assessed, and ``dt_limit`` its limit dt [s] (docs/numerics.md). A failing run never fails
+    the batch: it has its own status, and a run whose values are invalid (e.g. a negative
+    ``cylinder[1].k``) status 3 with its reason in ``invalid``.
 
     Parameters
     ----------
@@ -132,8 +135,8 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
     Returns
     -------
     BatchResult
-        The metric table (the overridden keys and every metric, one row per run), the kept
-        trajectories and the reasons of invalid runs.
+        The metric table (the overridden keys, every metric, then ``dt_over_limit`` and
+        ``dt_limit``, one row per run), the kept trajectories and the reasons of invalid runs.
 
     Raises
     ------
@@ -145,7 +148,7 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
     Warns
     -----
     ehpy.guidance.StepSizeWarning
-        When the base scenario itself is beyond its method's stability limit, unless
+        Once, when runs are beyond their own stability limit (how many, and the first), unless
         ``sim.force`` is set.
 
     See Also
@@ -165,11 +168,6 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
     ('Pa', 'm')
     """
     sc = _as_scenario(scenario)
-    if not sc.get("sim.force") and controller is None:
-        g = guidance.check(sc)
-        if g.unstable:
-            warnings.warn(f"{g.refusal()} (a batch runs anyway: each run reports its own status)",
-                          guidance.StepSizeWarning, stacklevel=2)
     if keep not in KEEP:
         raise ValueError(f"keep = {keep!r}: must be 'metrics' or 'trajectories'")
     model = sc.model_impl
@@ -223,6 +221,8 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         from .law import run_law
         out = run_law(sc, controller, cols, n, want, threads, int(first_index))
         assert isinstance(out, BatchResult)
+        # the guidance analyses the scenario's own law: a Python law's runs are not assessed
+        out.add_columns({"dt_over_limit": np.full(n, np.nan), "dt_limit": np.full(n, np.nan)})
         if cb is not None:
             cb(n)
         if bar is not None:
@@ -242,7 +242,34 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         for tr in b.trajectories.values():
             tr[rows] = np.nan
         b.invalid.update(refused)
+    _mark_step_size(b, sc, model, cols, n, threads, stacklevel=3)
     return b
+
+
+def _mark_step_size(b: BatchResult, sc: Scenario, model: Any, cols: Mapping[str, np.ndarray], n: int,
+                    threads: int | None, stacklevel: int) -> None:
+    """Adds each run's own step-size verdict to the table (docs/numerics.md): ``dt_over_limit`` 1
+    where that run alone would be refused (verdict unstable), 0 where not, NaN where not
+    assessed (values refused); ``dt_limit`` the limit dt [s] of its method. Warns once (unless
+    ``sim.force``) when any run is over its limit: the batch ran it anyway."""
+    verdict, limit = model.guidance_batch(sc, cols, n, threads)
+    ok = (verdict >= 0) & (b.status != INVALID)
+    over = np.where(ok, (verdict == 2).astype(np.float64), np.nan)
+    b.add_columns({"dt_over_limit": over, "dt_limit": np.where(ok, limit, np.nan)})
+    k = int(np.sum(over == 1))
+    if not k or sc.get("sim.force"):
+        return
+    g = guidance.check(sc)
+    i = int(np.flatnonzero(over == 1)[0])
+    dt = float(cols["sim.dt"][i]) if "sim.dt" in cols else float(sc.get("sim.dt"))
+    why = (f"sim.dt = {dt:g} s > its {g.method} limit {guidance._e(float(limit[i]))} s" if dt > limit[i] else
+           "its sampled loop at sim.control_period diverges")
+    head = f"{g.refusal()} (a batch runs anyway: each run reports its own status); " if g.unstable else \
+        f"{sc.source}: "
+    warnings.warn(f"{head}{k} of {n} runs are beyond their own step-size limit and would be refused alone "
+                  f"(the first, run {i}: {why}); they ran anyway, marked dt_over_limit = 1: their results may "
+                  "be wrong even with status 0 (docs/numerics.md)", guidance.StepSizeWarning,
+                  stacklevel=stacklevel)
 
 
 _MAX_THREADS = max(256, 4 * (os.cpu_count() or 1))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import abc
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Callable, Protocol
 
@@ -135,6 +136,31 @@ class Model(abc.ABC):
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         """The core's step-size guidance for a scenario (see :mod:`ehpy.guidance`)."""
         ...
+
+    def guidance_batch(self, sc: Scenario, overrides: Mapping[str, np.ndarray], n: int,
+                       threads: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """The step-size verdict each run of a batch would get alone, ``(verdict, limit)``: per
+        run 0 ok, 1 inaccurate, 2 unstable, -1 values refused, and the limit dt [s] of the
+        run's method. Here once per distinct row of overrides, through :meth:`Scenario.replace`
+        (a model whose guidance is cheap beside its runs); a model may do it in the core."""
+        verdict = np.full(n, -1, dtype=np.int8)
+        limit = np.full(n, np.nan)
+        keys = [k for k in overrides if k != "noise.seed"]  # the noise never moves a mode
+        rows = np.column_stack([overrides[k] for k in keys]) if keys else np.zeros((n, 0))
+        uniq, inverse = np.unique(rows, axis=0, return_inverse=True)
+        codes = {"ok": 0, "inaccurate": 1, "unstable": 2}
+        for j, row in enumerate(uniq):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    one = sc.replace(**dict(zip(keys, map(float, row)))) if keys else sc
+                g = self.guidance(one)
+            except (ScenarioError, ValueError):
+                continue
+            sel = inverse.reshape(-1) == j
+            verdict[sel] = codes[str(g["verdict"])]
+            limit[sel] = float(g["limits"][str(g["method"])][0])
+        return verdict, limit
 
     @abc.abstractmethod
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:

@@ -22,7 +22,14 @@ from typing import Any, Callable
 import numpy as np
 
 from .._core import SERVO_METRICS as _CORE_METRICS
-from .._core import SERVO_NUMERIC_KEYS, servo_guidance, servo_schema, simulate_servo_batch, validate_servo
+from .._core import (
+    SERVO_NUMERIC_KEYS,
+    servo_guidance,
+    servo_guidance_batch,
+    servo_schema,
+    simulate_servo_batch,
+    validate_servo,
+)
 from .._core import SERVO_SIGNALS as _CORE_SIGNALS
 from ..errors import ScenarioError
 from ..result import BatchResult, Result
@@ -303,6 +310,18 @@ class ServoModel(Model):
     def guidance(self, sc: Scenario) -> Mapping[str, Any]:
         numbers, texts, tables = sc.core_args()
         return servo_guidance(numbers, texts, tables)
+
+    def guidance_batch(self, sc: Scenario, overrides: Mapping[str, np.ndarray], n: int,
+                       threads: int | None) -> tuple[np.ndarray, np.ndarray]:
+        # in the core, in parallel: a sampled loop's guidance takes milliseconds, as long as a run
+        numbers, texts, tables = sc.core_args()
+        core: dict[str, np.ndarray] = {}
+        for k, v in overrides.items():
+            if k != "noise.seed":  # the noise never moves a mode
+                for ck in both_keys(k) or (k,):
+                    core[ck] = v
+        verdict, limit = servo_guidance_batch(numbers, texts, tables, list(core), columns(core, n), threads)
+        return np.asarray(verdict), np.asarray(limit)
 
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         key = (both_keys(key) or (key,))[0]

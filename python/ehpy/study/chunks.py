@@ -8,12 +8,14 @@ import functools
 import re
 import signal
 import threading
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from ..guidance import StepSizeWarning
 from ..law import LAW_ERROR, LAW_MARKER, LawError, load_law
 from ..result import atomic_write
 from ..scenario import Scenario
@@ -22,6 +24,8 @@ from .resume import StudyPaths
 from .spec import StudySpec
 
 DEFAULT_CHUNK = 128
+# each run's own step-size verdict, beside its metrics (docs/numerics.md)
+STEP_COLUMNS = ("dt_over_limit", "dt_limit")
 
 
 def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray, seeds: np.ndarray, first: int,
@@ -40,6 +44,8 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
     traj: dict[str, np.ndarray] = {}
     # why a run failed where the batch says (a refused value, a Python law that raised)
     reasons = np.full((len(scenarios), m), "", dtype=object)
+    # each run's own step-size verdict (simulate_batch's dt_over_limit, dt_limit); the study warns once
+    step = np.full((len(scenarios), m, len(STEP_COLUMNS)), np.nan)
     t = None
     for c, text in enumerate(scenarios):
         law = None
@@ -57,17 +63,21 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
         if progress is not None:
             cb = functools.partial(_offset_progress, progress, c * m)
         keep = "trajectories" if trajectories else "metrics"
-        try:
-            b = simulate_batch(sc, over, keep=keep, threads=threads, progress=cb, first_index=int(first),
-                               controller=law)
-        except LawError as e:
-            # a law that returned no control input: its runs get status 5 as if it had raised
-            # (the core fills the shapes), the other controllers of the study go on
-            b = simulate_batch(sc, over, keep=keep, threads=threads, first_index=int(first),
-                               controller=functools.partial(_refuse, e))
-            b.invalid.update((int(i), str(e)) for i in np.flatnonzero(b.status == LAW_ERROR))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", StepSizeWarning)  # said once for the whole study
+            try:
+                b = simulate_batch(sc, over, keep=keep, threads=threads, progress=cb, first_index=int(first),
+                                   controller=law)
+            except LawError as e:
+                # a law that returned no control input: its runs get status 5 as if it had raised
+                # (the core fills the shapes), the other controllers of the study go on
+                b = simulate_batch(sc, over, keep=keep, threads=threads, first_index=int(first),
+                                   controller=functools.partial(_refuse, e))
+                b.invalid.update((int(i), str(e)) for i in np.flatnonzero(b.status == LAW_ERROR))
         for i, name in enumerate(names):
             metrics[c, :, i] = b.metrics[name]
+        for i, name in enumerate(STEP_COLUMNS):
+            step[c, :, i] = b.metrics[name]
         for i, why in b.invalid.items():
             reasons[c, i] = why
         if trajectories:
@@ -75,7 +85,7 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
             for s in signals:
                 v = model.signal(b.trajectories, s)
                 traj.setdefault(s, np.empty((len(scenarios), m, len(t))))[c] = v
-    return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons}
+    return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons, "step": step}
 
 
 def _refuse(error: LawError, t: float, meas: Any, ref: Any, state: Any) -> Any:
@@ -104,7 +114,7 @@ def _chunk_name(a: int, b: int, ext: str) -> str:
 
 
 def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.ndarray,
-                 reasons: np.ndarray | None = None) -> Any:
+                 reasons: np.ndarray | None = None, step: np.ndarray | None = None) -> Any:
     """Rows of one chunk, sample-major: (sample, controller) for each sample, each controller."""
     import pandas as pd
     C, m, _ = metrics.shape
@@ -117,6 +127,8 @@ def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.nd
         cols[name] = flat[:, i].astype(np.int64) if name == "status" else flat[:, i]
     cols["reason"] = (np.full(m * C, "", dtype=object) if reasons is None
                       else reasons.transpose(1, 0).reshape(m * C))
+    for i, name in enumerate(STEP_COLUMNS):
+        cols[name] = np.full(m * C, np.nan) if step is None else step[:, :, i].transpose(1, 0).reshape(m * C)
     df = pd.DataFrame(cols)
     df["controller"] = df["controller"].astype(str)
     return df
@@ -160,7 +172,7 @@ def _write_chunk_files(spec: StudySpec, chunks: Path, res: Mapping[str, Any], va
         for s, a in res["traj"].items():
             arrays[s] = a.transpose(1, 0, 2).reshape(m * len(spec.controllers), -1)
         _write_npz(chunks / _chunk_name(first, first + m, "npz"), arrays)
-    df = _chunk_frame(spec, first, values, res["metrics"], res.get("reasons"))
+    df = _chunk_frame(spec, first, values, res["metrics"], res.get("reasons"), res.get("step"))
     atomic_write(chunks / _chunk_name(first, first + m, "parquet"), lambda tmp: df.to_parquet(tmp, index=False))
 
 
@@ -210,6 +222,9 @@ def _combine(spec: StudySpec, chunks: Path, paths: StudyPaths) -> Any:
     for f in frames:
         if "reason" not in f:  # a chunk written before runs carried their reason
             f["reason"] = ""
+        for name in STEP_COLUMNS:  # or their step-size verdict: not assessed
+            if name not in f:
+                f[name] = np.nan
     df = pd.concat(frames, ignore_index=True)
     atomic_write(paths.metrics, lambda tmp: write_metrics(tmp, df))
     if spec.keep == "trajectories":

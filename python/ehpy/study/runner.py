@@ -168,6 +168,7 @@ def _run(spec: StudySpec, paths: StudyPaths, chunks: Path, values: np.ndarray, d
         df = pd.read_parquet(paths.metrics)
     if spec.keep == "trajectories":
         paths.trajectories = paths.dir / "trajectories.npz"
+    _warn_step_size(spec, df)
     envelope = _envelope(spec, values, paths, ex, progress)
     summary = summarize(df, spec, envelope_note=envelope.get("note"))
     atomic_write(paths.summary, lambda tmp: Path(tmp).write_text(summary))
@@ -178,6 +179,23 @@ def _run(spec: StudySpec, paths: StudyPaths, chunks: Path, values: np.ndarray, d
         from . import sensitivity
         sensitivity.after_study(df, spec, paths)
     return Study(spec, df, summary, paths, runs, time.perf_counter() - t0)
+
+
+def _warn_step_size(spec: StudySpec, df: Any) -> None:
+    """One warning for the whole study when runs went beyond their own step-size limit (each
+    chunk's batch keeps its own quiet)."""
+    if "dt_over_limit" not in df or spec.scenario.get("sim.force"):
+        return
+    over = df["dt_over_limit"].to_numpy(dtype=float) == 1
+    if over.any():
+        import warnings
+
+        from ..guidance import StepSizeWarning
+        first = df[over].iloc[0]
+        warnings.warn(f"{spec.source}: {int(over.sum())} of {len(df)} runs are beyond their own step-size limit "
+                      f"and would be refused alone (the first: sample {int(first['sample'])}, {first['controller']}, "
+                      f"limit dt {first['dt_limit']:.2g} s); they ran anyway, marked dt_over_limit = 1 in "
+                      "metrics.parquet and counted in summary.md (docs/numerics.md)", StepSizeWarning, stacklevel=2)
 
 
 def _run_chunks(spec: StudySpec, todo: Sequence[tuple[int, int]], values: np.ndarray, chunks: Path, ex: Executor,

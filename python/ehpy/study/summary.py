@@ -44,6 +44,7 @@ def _uncontrolled_summary(df: Any, spec: StudySpec, envelope_note: str | None) -
     L += _varied_lines(spec, "nothing")
     L.append(f"- metrics over t ≥ {spec.scenario.get('sim.t_skip'):g} s of {spec.scenario.get('sim.t_end'):g} s; "
              "percentiles over the runs with status 0")
+    L += _step_lines(df)
     if envelope_note:
         L.append(f"- {envelope_note}")
     st = df["status"].to_numpy()
@@ -64,6 +65,25 @@ def _uncontrolled_summary(df: Any, spec: StudySpec, envelope_note: str | None) -
         cells = [_g(x) for x in np.percentile(v, PERCENTILES)] if len(v) else ["—"] * 3
         L.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(L) + "\n"
+
+
+def _step_lines(df: Any) -> list[str]:
+    """How many runs ran beyond their own step-size limit (``dt_over_limit`` = 1), per controller."""
+    if "dt_over_limit" not in df:
+        return ["- step size: not assessed (a table written before runs carried their verdict)"]
+    over = df["dt_over_limit"].to_numpy(dtype=float) == 1
+    if not over.any():
+        unassessed = int(np.isnan(df["dt_over_limit"].to_numpy(dtype=float)).sum())
+        return ["- step size: every run within its own stability limit (`dt_over_limit` = 0)"
+                + (f"; {unassessed} runs not assessed (a Python law, or values refused)" if unassessed else "")]
+    parts = []
+    for c, g in df[over].groupby("controller", sort=False):
+        ok = int((g["status"] == 0).sum())
+        parts.append(f"{c}: {len(g)} of {int((df['controller'] == c).sum())} ({ok} with status 0)")
+    return [(f"- **step size: {int(over.sum())} of {len(df)} runs beyond their own stability limit** "
+            f"(`dt_over_limit` = 1: run alone, each would be refused): {'; '.join(parts)}. They ran anyway; "
+            "their metrics may be wrong even with status 0, and the percentiles below include those "
+            "(docs/numerics.md)")]
 
 
 def _reason_lines(df: Any, most: int = 5) -> list[str]:
@@ -100,6 +120,7 @@ def summarize(df: Any, spec: StudySpec, envelope_note: str | None = None) -> str
     t_skip = spec.scenario.get("sim.t_skip")
     L.append(f"- metrics over t ≥ {t_skip:g} s of {spec.scenario.get('sim.t_end'):g} s; percentiles over the "
              "runs with status 0")
+    L += _step_lines(df)
     if envelope_note:
         L.append(f"- {envelope_note}")
     L += ["", "## Failures", "", "| controller | runs | failed | rate | "
