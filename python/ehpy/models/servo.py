@@ -320,8 +320,12 @@ class ServoModel(Model):
             if k != "noise.seed":  # the noise never moves a mode
                 for ck in both_keys(k) or (k,):
                     core[ck] = v
-        verdict, limit = servo_guidance_batch(numbers, texts, tables, list(core), columns(core, n), threads)
-        return np.asarray(verdict), np.asarray(limit)
+        # once per distinct row (a choice, or every sample under one set of gains)
+        uniq, inverse = np.unique(columns(core, n), axis=0, return_inverse=True)
+        verdict, limit = servo_guidance_batch(numbers, texts, tables, list(core), np.ascontiguousarray(uniq),
+                                              threads)
+        inverse = inverse.reshape(-1)
+        return np.asarray(verdict)[inverse], np.asarray(limit)[inverse]
 
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         key = (both_keys(key) or (key,))[0]

@@ -53,6 +53,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ScenarioError
+from ..guidance import StepSizeWarning
 from ..result import atomic_write, strict_json
 from .spec import CONTROLLERS
 
@@ -292,7 +294,14 @@ def run_candidates(ts: TuneSpec, gains: np.ndarray, values: np.ndarray, seeds: n
         for j, tk in enumerate(ts.keys):
             over[tk.key] = np.repeat(rows[:, j], n)
         cb = (lambda done: progress(base + done)) if progress is not None else False
-        return simulate_batch(ts.scenario, over, keep="metrics", threads=threads, progress=cb, first_index=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", StepSizeWarning)  # one fixed line below, not one per generation
+            b = simulate_batch(ts.scenario, over, keep="metrics", threads=threads, progress=cb, first_index=0)
+        if np.any(b["dt_over_limit"] == 1) and not ts.scenario.get("sim.force"):
+            warnings.warn(f"{ts.study.source}: some candidates' runs are beyond their own step-size limit "
+                          "(dt_over_limit = 1; run alone, each would be refused): their metrics may be wrong "
+                          "even with status 0 (docs/numerics.md)", StepSizeWarning, stacklevel=2)
+        return b
 
     if ts.study.noisy:
         parts = [batch(gains[p:p + 1], p * n) for p in range(P)]
