@@ -141,6 +141,9 @@ fn servo_guidance<'py>(
     guidance_dict(py, &ehcore::solve::guidance::servo_guidance(&c))
 }
 
+/// Per run: the verdict code and the limit dt of its method.
+type Verdicts<'py> = (Bound<'py, PyArray1<i8>>, Bound<'py, PyArray1<f64>>);
+
 /// The step-size verdict each run of a batch would get alone (overrides as
 /// `simulate_servo_batch` takes them), on `threads` threads without the GIL: per run the verdict
 /// (0 ok, 1 inaccurate, 2 unstable, -1 values the run refuses) and the limit dt [s] of its
@@ -155,7 +158,7 @@ fn servo_guidance_batch<'py>(
     keys: Vec<String>,
     values: PyReadonlyArray2<'py, f64>,
     threads: Option<usize>,
-) -> PyResult<(Bound<'py, PyArray1<i8>>, Bound<'py, PyArray1<f64>>)> {
+) -> PyResult<Verdicts<'py>> {
     use ehcore::solve::guidance::Verdict;
     use rayon::prelude::*;
     let base = servo_config(numbers, texts, tables)?;

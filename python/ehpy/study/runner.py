@@ -192,10 +192,12 @@ def _warn_step_size(spec: StudySpec, df: Any) -> None:
 
         from ..guidance import StepSizeWarning
         first = df[over].iloc[0]
+        lim = float(first["dt_limit"])
+        why = f"limit dt {lim:.2g} s" if np.isfinite(lim) else "its sampled loop diverges"
         warnings.warn(f"{spec.source}: {int(over.sum())} of {len(df)} runs are beyond their own step-size limit "
                       f"and would be refused alone (the first: sample {int(first['sample'])}, {first['controller']}, "
-                      f"limit dt {first['dt_limit']:.2g} s); they ran anyway, marked dt_over_limit = 1 in "
-                      "metrics.parquet and counted in summary.md (docs/numerics.md)", StepSizeWarning, stacklevel=2)
+                      f"{why}); they ran anyway, marked dt_over_limit = 1 in metrics.parquet and counted in "
+                      "summary.md (docs/numerics.md)", StepSizeWarning, stacklevel=2)
 
 
 def _run_chunks(spec: StudySpec, todo: Sequence[tuple[int, int]], values: np.ndarray, chunks: Path, ex: Executor,
