@@ -401,8 +401,12 @@ def test_a_study_without_finite_metrics_draws_its_figures_without_warnings(tmp_p
     d = {"scenario": "paper", "n": 3, "set": {"sim.t_end": 0.1, "sim.t_skip": 0.0}, "output": {"envelope": 2},
          "vary": {"plant.m": {"dist": "loguniform", "low": 1e-9, "high": 2e-9},
                   "plant.beta_e": {"dist": "uniform", "low": 1e14, "high": 2e14}}}  # every run fails
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         st = ehpy.montecarlo(d, out=tmp_path / "s", progress=False)
+    # no warning from the figures; one from the study: its runs are beyond their step-size limit
+    kinds = [w.category.__name__ for w in caught]
+    assert kinds == ["StepSizeWarning"], [str(w.message) for w in caught]
+    assert "3 of 3 runs are beyond their own step-size limit" in str(caught[0].message)
     # no envelope figure: every run failed, so no trajectory to draw; the other two say so in a note
     assert sorted(p.name for p in st.out.plots) == ["ecdf.png", "scatter.png"]
