@@ -7,7 +7,6 @@ within bounds; then check that the residual looks like the noise. See ``docs/lin
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -110,6 +109,13 @@ def _clean(v: Any) -> Any:
     return v
 
 
+# why a value of fit.json can be null (strict JSON has no NaN or Infinity)
+FIT_NULLS = {"std_errors": "unbounded: the key is not identifiable from these data (J^T J is singular, e.g. "
+                           "under a constant u); see notes",
+             "rms_residual": "the replay at the estimates failed",
+             "cost": "the replay at the estimates failed"}
+
+
 @dataclass
 class FitResult:
     """Estimates, standard errors and covariance keyed by dotted key, the fit's trajectories, the
@@ -153,11 +159,11 @@ class FitResult:
 
     def save(self, out_dir: str | os.PathLike[str]) -> list[Path]:
         """Writes ``fit.json`` and ``fit.png`` to ``out_dir``."""
-        from ..result import atomic_write
+        from ..result import atomic_write, strict_json
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         pj, pp = d / "fit.json", d / "fit.png"
-        text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
+        text = strict_json(self.to_dict(), FIT_NULLS)
         atomic_write(pj, lambda tmp: Path(tmp).write_text(text), ".json")
         self.plot(pp)
         return [pj, pp]
