@@ -9,7 +9,6 @@ import signal
 import sys
 from pathlib import Path
 
-from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
 from .status import OK
 
@@ -17,17 +16,8 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_NOT_OK, EXIT_INTERRUPTED = 0, 1, 2, 3
 
 
 def _scenario(arg: str, sets: list[str] | None = None):  # type: ignore[no-untyped-def]
-    from .scenario import Scenario
-    sc = Scenario.from_arg(arg)
-    if sets:
-        changes = {}
-        for s in sets:
-            if "=" not in s:
-                raise ScenarioError("--set", s, s, "must be KEY=VALUE, e.g. plant.m=12")
-            k, v = s.split("=", 1)
-            changes[k.strip()] = _parse_value(v.strip())
-        sc = sc.replace(**changes)
-    return sc
+    from .scenario import load_scenario_arg  # the scenario layer's, imported when a command runs
+    return load_scenario_arg(arg, sets)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

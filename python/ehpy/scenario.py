@@ -332,3 +332,18 @@ class Scenario:
 
     def __repr__(self) -> str:
         return f"Scenario({self.source!r}, model={self.model!r})"
+
+
+def load_scenario_arg(arg: str, sets: list[str] | None = None) -> Scenario:
+    """A scenario from a command-line argument (a file or a built-in name, see
+    :meth:`Scenario.from_arg`) with its ``--set KEY=VALUE`` changes applied."""
+    sc = Scenario.from_arg(arg)
+    if sets:
+        changes = {}
+        for s in sets:
+            if "=" not in s:
+                raise ScenarioError("--set", s, s, "must be KEY=VALUE, e.g. plant.m=12")
+            k, v = s.split("=", 1)
+            changes[k.strip()] = _toml.parse_value(v.strip())
+        sc = sc.replace(**changes)
+    return sc

@@ -733,7 +733,7 @@ def parse_noise(text: str | None) -> dict[str, float]:
 
 
 def cmd_fit(args: Any) -> int:
-    from ..cli import _scenario
+    from ..scenario import load_scenario_arg as _scenario
     sc = _scenario(args.scenario, args.set)
     keys = [k.strip() for k in args.keys.split(",") if k.strip()]
     bounds, noise = parse_bounds(args.bounds), parse_noise(args.noise)

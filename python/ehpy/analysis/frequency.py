@@ -285,7 +285,7 @@ def cmd_frequency_response(args: Any) -> int:
 
 
 def _frequency_response_cmd(args: Any, law: Any) -> int:
-    from ..cli import _scenario
+    from ..scenario import load_scenario_arg as _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)

@@ -1156,7 +1156,7 @@ def cmd_linearize(args: Any) -> int:
 
 
 def _linearize_cmd(args: Any, law: Any) -> int:
-    from ..cli import _scenario
+    from ..scenario import load_scenario_arg as _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)
