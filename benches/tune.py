@@ -70,6 +70,7 @@ def bench_tune(budget: int, lines: list[str]) -> None:
 
 def bench_sensitivity(sens_n: int, lines: list[str]) -> None:
     from ehpy import study as st
+    from ehpy.plots.study import plot_sensitivity
     from ehpy.simulate import simulate_batch
     from ehpy.study import sensitivity as gsa
     d, _ = gsa._raw("sensitivity")
@@ -99,7 +100,7 @@ def bench_sensitivity(sens_n: int, lines: list[str]) -> None:
         table.to_parquet(Path(tmp) / "x.parquet")
         t_an = time.perf_counter() - t
         t = time.perf_counter()
-        gsa.plot_indices(table, spec, Path(tmp) / "sensitivity.png")
+        plot_sensitivity(table, spec, Path(tmp) / "sensitivity.png")
         t_plot = time.perf_counter() - t
     l1 = load()
     des = spec.sensitivity

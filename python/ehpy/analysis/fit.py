@@ -163,33 +163,9 @@ class FitResult:
         return [pj, pp]
 
     def plot(self, path: str | os.PathLike[str]) -> None:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        from ..result import atomic_write
-        names = list(self.measured)
-        fig, axes = plt.subplots(2 * len(names), 1, sharex=True, figsize=(8, 2.6 * 2 * len(names)))
-        for k, name in enumerate(names):
-            ax, axr = axes[2 * k], axes[2 * k + 1]
-            ax.plot(self.t, self.measured[name], ".", ms=2, color="0.5", label="data")
-            ax.plot(self.t, self.fitted[name], "-", lw=1, label="fitted model")
-            ax.set_ylabel(name + (" [m]" if name == "y" else " [Pa]"))
-            ax.legend(fontsize=8)
-            axr.plot(self.t, self.measured[name] - self.fitted[name], lw=0.8)
-            sig = self.noise.get(name)
-            if sig and math.isfinite(sig):
-                for sgn in (-RMS_LIMIT, RMS_LIMIT):
-                    axr.axhline(sgn * sig, color="r", lw=0.6, ls="--")
-            axr.set_ylabel("residual")
-        axes[-1].set_xlabel("t [s]")
-        text = ", ".join(f"{k} = {v:.4g} ± {self.std_errors[k]:.2g}" for k, v in self.estimates.items())
-        if self.warnings:
-            text += f"  — NOT CREDIBLE ({len(self.warnings)} warning(s), see fit.json)"
-        axes[0].set_title(text, fontsize=8, color="r" if self.warnings else "k")
-        fig.tight_layout()
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
-        plt.close(fig)
+        """Writes ``fit.png``: the data, the fitted model and the residuals (:mod:`ehpy.plots.fit`)."""
+        from ..plots.fit import plot_fit
+        plot_fit(self, path, RMS_LIMIT)
 
 
 def load_data(data: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[dict[str, np.ndarray], str]:

@@ -97,12 +97,8 @@ class FrequencyResponse:
 
     def plot(self, path: str | os.PathLike[str], title: str = "") -> None:
         """Writes :meth:`figure` as a .png."""
-        import matplotlib.pyplot as plt
-
-        from ..result import atomic_write
-        fig = self.figure(title)
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
-        plt.close(fig)
+        from ..plots.bode import save_png
+        save_png(self.figure(title), path)
 
 
 def _fit_sine(t: np.ndarray, y: np.ndarray, w: float) -> tuple[complex, float]:

@@ -1118,12 +1118,8 @@ def bode_figure(sc: Scenario | str | os.PathLike[str], loop: str = "closed", at:
 def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str], loop: str = "closed",
               at: float = 0.0, *, controller: Any = None) -> None:
     """Writes a Bode plot (.png): y/yd of the closed loop, or u → y of the plant."""
-    import matplotlib.pyplot as plt
-
-    from ..result import atomic_write
-    fig = bode_figure(sc, loop, at, controller=controller)
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
-    plt.close(fig)
+    from ..plots.bode import save_png
+    save_png(bode_figure(sc, loop, at, controller=controller), path)
 
 
 def cli_law(spec: str | None) -> Any:

@@ -3,13 +3,15 @@ response beside it (``ehpy frequency-response --plot``)."""
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 
+from ..result import atomic_write
 from . import base  # noqa: F401  (the Agg backend)
 
-__all__ = ["GAIN_SPAN_DB", "PHASE_SPAN_DEG", "bode_axes", "clamp_flat", "frequency_response_figure"]
+__all__ = ["GAIN_SPAN_DB", "PHASE_SPAN_DEG", "bode_axes", "clamp_flat", "frequency_response_figure", "save_png"]
 
 #: Smallest y-range drawn: a response flatter than this (round-off, ±1e-7 dB) is drawn flat in it.
 GAIN_SPAN_DB = 2.0
@@ -97,3 +99,10 @@ def frequency_response_figure(fr: Any, title: str = "") -> Any:
         ax1.set_title(title)
     fig.tight_layout()
     return fig
+
+
+def save_png(fig: Any, path: str | os.PathLike[str]) -> None:
+    """Writes a Bode figure as a .png (under a temporary name, then renamed) and closes it."""
+    import matplotlib.pyplot as plt
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
+    plt.close(fig)

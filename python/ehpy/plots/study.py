@@ -1,7 +1,8 @@
 """Monte-Carlo study plots (docs/studies.md): error envelope, ECDFs, metric vs each sampled parameter.
 
 Circuit studies get the same three files for circuit quantities: bands of p1(t) and x_1(t) (the
-rod's z(t)), ECDFs and scatter plots of max_p1 and max_x_1 (max_z).
+rod's z(t)), ECDFs and scatter plots of max_p1 and max_x_1 (max_z). The study's analyses draw
+here too: the sensitivity indices (sensitivity.png) and the tuning's convergence and ECDF.
 
 Drawn on bare ``matplotlib.figure.Figure`` objects (Agg, no pyplot state), saved as PNG under
 a temporary name and renamed.
@@ -9,6 +10,7 @@ a temporary name and renamed.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -252,3 +254,104 @@ FIGURE_SETS: dict[str, tuple[Any, Any, Any, str]] = {
     "controllers": (plot_envelope, plot_ecdf, plot_scatter, "bands"),
     "signals": (plot_envelope_circuit, plot_ecdf_circuit, plot_scatter_circuit, "signals"),
 }
+
+
+# sensitivity indices (ehpy.study.sensitivity)
+
+
+def plot_sensitivity(table: Any, spec: Any, path: Path) -> Path:
+    """Bars of S1 and ST (Morris: mu_star) per key with the confidence intervals, one panel per
+    controller × metric."""
+    des = spec.sensitivity
+    panels = [(c, m) for c in spec.controllers for m in des.metrics]
+    cols = min(len(panels), 2)
+    rows = math.ceil(len(panels) / cols)
+    keys = list(spec.keys)
+    fig = _figure(5.2 * cols, 0.9 + 0.45 * len(keys) * rows + 0.6 * rows)
+    axes = fig.subplots(rows, cols, squeeze=False)
+    y = np.arange(len(keys))
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (c, m) in zip(axes.flat, panels):
+        sub = table[(table["controller"] == c) & (table["metric"] == m)].set_index("key").reindex(keys)
+        if int(sub["failed"].iloc[0]):
+            ax.text(0.5, 0.5, f"not computed:\n{int(sub['failed'].iloc[0])} failed runs", ha="center",
+                    va="center", transform=ax.transAxes)
+        elif des.method == "sobol":
+            h = 0.38
+            ax.barh(y - h / 2, sub["S1"], h, xerr=sub["S1_conf"], capsize=3, label="S1 (first order)")
+            ax.barh(y + h / 2, sub["ST"], h, xerr=sub["ST_conf"], capsize=3, label="ST (total)")
+            ax.axvline(0, color="k", lw=0.6)
+            ax.set_xlabel("Sobol index (share of variance)")
+            ax.legend(loc="lower right", fontsize=8)
+        else:
+            ax.barh(y, sub["mu_star"], 0.6, xerr=sub["mu_star_conf"], capsize=3, label="mu*")
+            ax.plot(sub["sigma"], y, "k|", ms=12, label="sigma")
+            ax.set_xlabel(f"Morris mu* of {m} (per unit-cube step)")
+            ax.legend(loc="lower right", fontsize=8)
+        ax.set_yticks(y)
+        ax.set_yticklabels(keys, fontsize=8)
+        ax.invert_yaxis()
+        ax.set_title(f"{m}" + (f" — {c}" if len(spec.controllers) > 1 or spec.circuit is False else ""),
+                     fontsize=10)
+        ax.grid(axis="x", alpha=0.3)
+    return _save(fig, path)
+
+
+# tuning (ehpy.study.tuning)
+
+
+def plot_tune(ts: Any, data: Mapping[str, Any], outdir: Path) -> list[Path]:
+    """The figures of ``ehpy tune``: convergence.png, and ecdf.png once validated."""
+    out = [plot_tune_convergence(ts, data, outdir / "convergence.png")]
+    if data.get("validation") and (outdir / "validation.npz").is_file():
+        out.append(plot_tune_ecdf(ts, data, outdir / "ecdf.png", outdir / "validation.npz"))
+    return out
+
+
+def plot_tune_convergence(ts: Any, data: Mapping[str, Any], path: Path) -> Path:
+    """Best feasible objective so far and each generation's candidates against evaluations, with
+    the scenario's own gains' training value."""
+    fig = _figure(6.4, 3.8)
+    ax = fig.subplots()
+    ev, best, pts_x, pts_y = [], [], [], []
+    for h in data["history"]:
+        ev.append(h["evaluations"])
+        best.append(np.nan if h["best"] is None else h["best"])
+        for o in h["objective"]:
+            if o is not None:
+                pts_x.append(h["evaluations"])
+                pts_y.append(o)
+    ax.plot(pts_x, pts_y, ".", color="0.7", ms=3, label="candidates (training)")
+    ax.step(ev, best, where="post", color="C0", lw=2, label="best feasible so far")
+    b = data.get("baseline_objective")
+    if b is not None and np.isfinite(b):
+        ax.axhline(b, color="C3", ls="--", label="scenario's own gains")
+    ax.set_yscale("log")
+    ax.set_xlabel("candidate evaluations")
+    ax.set_ylabel(f"{ts.stat} of {ts.metric} over {data['samples']} samples")
+    ax.set_title("CMA-ES convergence", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_tune_ecdf(ts: Any, data: Mapping[str, Any], path: Path, npz: Path) -> Path:
+    """ECDF of the objective's metric on the fresh validation samples: tuned against the
+    scenario's own gains (failed runs off the curve, counted in the legend)."""
+    with np.load(npz) as z:
+        ys = {"tuned": z["tuned"], "scenario's own gains": z["baseline"]}
+    fig = _figure(6.4, 3.8)
+    ax = fig.subplots()
+    for (name, y), col in zip(ys.items(), ("C0", "C3")):
+        ok = np.sort(y[np.isfinite(y)])
+        lab = f"{name} ({len(y) - len(ok)} failed)" if len(ok) < len(y) else name
+        if len(ok):
+            ax.step(ok, np.arange(1, len(ok) + 1) / len(y), where="post", color=col, label=lab)
+    ax.set_xscale("log")
+    ax.set_xlabel(f"{ts.metric} on {len(next(iter(ys.values())))} fresh samples")
+    ax.set_ylabel("fraction of samples")
+    ax.set_title("before / after tuning", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="lower right")
+    return _save(fig, path)

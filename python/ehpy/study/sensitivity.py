@@ -300,52 +300,9 @@ def after_study(df: Any, spec: Any, paths: Any) -> Any:
     text = report(table, extras, spec, elapsed)
     atomic_write(out / "sensitivity.md", lambda tmp: Path(tmp).write_text(text))
     if spec.plots:
-        paths.plots.append(plot_indices(table, spec, out / "sensitivity.png"))
+        from ..plots.study import plot_sensitivity  # matplotlib only when drawing
+        paths.plots.append(plot_sensitivity(table, spec, out / "sensitivity.png"))
     return table
-
-
-# ----------------------------------------------------------------------------------------------
-# plot
-
-
-def plot_indices(table: Any, spec: Any, path: Path) -> Path:
-    """Bars of S1 and ST (Morris: mu_star) per key with the confidence intervals, one panel per
-    controller × metric."""
-    from ..plots.study import _figure, _save
-    des: Design = spec.sensitivity
-    panels = [(c, m) for c in spec.controllers for m in des.metrics]
-    cols = min(len(panels), 2)
-    rows = math.ceil(len(panels) / cols)
-    keys = list(spec.keys)
-    fig = _figure(5.2 * cols, 0.9 + 0.45 * len(keys) * rows + 0.6 * rows)
-    axes = fig.subplots(rows, cols, squeeze=False)
-    y = np.arange(len(keys))
-    for ax in axes.flat[len(panels):]:
-        ax.set_visible(False)
-    for ax, (c, m) in zip(axes.flat, panels):
-        sub = table[(table["controller"] == c) & (table["metric"] == m)].set_index("key").reindex(keys)
-        if int(sub["failed"].iloc[0]):
-            ax.text(0.5, 0.5, f"not computed:\n{int(sub['failed'].iloc[0])} failed runs", ha="center",
-                    va="center", transform=ax.transAxes)
-        elif des.method == "sobol":
-            h = 0.38
-            ax.barh(y - h / 2, sub["S1"], h, xerr=sub["S1_conf"], capsize=3, label="S1 (first order)")
-            ax.barh(y + h / 2, sub["ST"], h, xerr=sub["ST_conf"], capsize=3, label="ST (total)")
-            ax.axvline(0, color="k", lw=0.6)
-            ax.set_xlabel("Sobol index (share of variance)")
-            ax.legend(loc="lower right", fontsize=8)
-        else:
-            ax.barh(y, sub["mu_star"], 0.6, xerr=sub["mu_star_conf"], capsize=3, label="mu*")
-            ax.plot(sub["sigma"], y, "k|", ms=12, label="sigma")
-            ax.set_xlabel(f"Morris mu* of {m} (per unit-cube step)")
-            ax.legend(loc="lower right", fontsize=8)
-        ax.set_yticks(y)
-        ax.set_yticklabels(keys, fontsize=8)
-        ax.invert_yaxis()
-        ax.set_title(f"{m}" + (f" — {c}" if len(spec.controllers) > 1 or spec.circuit is False else ""),
-                     fontsize=10)
-        ax.grid(axis="x", alpha=0.3)
-    return _save(fig, path)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -427,7 +384,6 @@ __all__: Sequence[str] = (
     "analyze",
     "attach",
     "parse",
-    "plot_indices",
     "ranked",
     "report",
     "sensitivity",

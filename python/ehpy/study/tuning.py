@@ -511,7 +511,8 @@ def tune(study: Any, out: str | os.PathLike | None = None, *, resume: bool = Fal
     _write_json(path, data)
     res = TuneResult(data, outdir, evaluated_now=runs_now, elapsed=time.perf_counter() - t0)
     if plots and spec.plots:
-        res.plots = plot_all(ts, data, outdir)
+        from ..plots.study import plot_tune  # matplotlib only when drawing
+        res.plots = plot_tune(ts, data, outdir)
     return res
 
 
@@ -546,67 +547,6 @@ def _validate(ts: TuneSpec, data: Mapping[str, Any], threads: int | None, outdir
             out.setdefault("constraints", {})[k] = {"tuned": num(ev[kk][0]), "baseline": num(ev[kk][1]),
                                                     "limit": ts.constraints[k]}
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# plots
-
-
-def plot_all(ts: TuneSpec, data: Mapping[str, Any], outdir: Path) -> list[Path]:
-    out = [plot_convergence(ts, data, outdir / "convergence.png")]
-    if data.get("validation") and (outdir / "validation.npz").is_file():
-        out.append(plot_ecdf(ts, data, outdir / "ecdf.png", outdir / "validation.npz"))
-    return out
-
-
-def plot_convergence(ts: TuneSpec, data: Mapping[str, Any], path: Path) -> Path:
-    """Best feasible objective so far and each generation's candidates against evaluations, with
-    the scenario's own gains' training value."""
-    from ..plots.study import _figure, _save
-    fig = _figure(6.4, 3.8)
-    ax = fig.subplots()
-    ev, best, pts_x, pts_y = [], [], [], []
-    for h in data["history"]:
-        ev.append(h["evaluations"])
-        best.append(np.nan if h["best"] is None else h["best"])
-        for o in h["objective"]:
-            if o is not None:
-                pts_x.append(h["evaluations"])
-                pts_y.append(o)
-    ax.plot(pts_x, pts_y, ".", color="0.7", ms=3, label="candidates (training)")
-    ax.step(ev, best, where="post", color="C0", lw=2, label="best feasible so far")
-    b = data.get("baseline_objective")
-    if b is not None and np.isfinite(b):
-        ax.axhline(b, color="C3", ls="--", label="scenario's own gains")
-    ax.set_yscale("log")
-    ax.set_xlabel("candidate evaluations")
-    ax.set_ylabel(f"{ts.stat} of {ts.metric} over {data['samples']} samples")
-    ax.set_title("CMA-ES convergence", fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    return _save(fig, path)
-
-
-def plot_ecdf(ts: TuneSpec, data: Mapping[str, Any], path: Path, npz: Path) -> Path:
-    """ECDF of the objective's metric on the fresh validation samples: tuned against the
-    scenario's own gains (failed runs off the curve, counted in the legend)."""
-    from ..plots.study import _figure, _save
-    with np.load(npz) as z:
-        ys = {"tuned": z["tuned"], "scenario's own gains": z["baseline"]}
-    fig = _figure(6.4, 3.8)
-    ax = fig.subplots()
-    for (name, y), col in zip(ys.items(), ("C0", "C3")):
-        ok = np.sort(y[np.isfinite(y)])
-        lab = f"{name} ({len(y) - len(ok)} failed)" if len(ok) < len(y) else name
-        if len(ok):
-            ax.step(ok, np.arange(1, len(ok) + 1) / len(y), where="post", color=col, label=lab)
-    ax.set_xscale("log")
-    ax.set_xlabel(f"{ts.metric} on {len(next(iter(ys.values())))} fresh samples")
-    ax.set_ylabel("fraction of samples")
-    ax.set_title("before / after tuning", fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="lower right")
-    return _save(fig, path)
 
 
 # ----------------------------------------------------------------------------------------------
