@@ -321,7 +321,8 @@ def _bare_point(sc: Scenario, x3: float, xv: float, u: float) -> OperatingPoint:
 
 def _areas(p: dict[str, Any]) -> tuple[float, float]:
     """The two-chamber cylinder's (aA, aB) (0 = plant.ap)."""
-    return p["aa"] or p["ap"], p["ab"] or p["ap"]
+    from ..models.servo import two_chamber_value
+    return two_chamber_value(p, "aa"), two_chamber_value(p, "ab")
 
 
 def _fd_scenario(sc: Scenario, op: OperatingPoint) -> Scenario:

@@ -45,29 +45,51 @@ def both_keys(key: str) -> tuple[str, str] | None:
         return f"plant.{key[len(BOTH):]}", f"controller.model.{key[len(BOTH):]}"
     return None
 
-# A numeric key's default and bounds come from the core (``_core.servo_schema()``, the bounds its
-# own checks enforce); CORE in a schema below marks such a key, and every core key the tables
-# leave out is added at the end of its section, so a key added in the core needs no Python line.
-CORE: Any = object()
+
+class Core:
+    """A core numeric key in a schema below: its default and bound come from the core
+    (``_core.servo_schema()``, the bounds its own checks enforce). ``ge`` / ``gt`` declare, beside
+    the key, where the front refuses more: a tighter lower bound, never a looser one (an earlier,
+    clearer error on a value the model cannot mean; tests/test_front_schema.py checks)."""
+
+    def __init__(self, **bound: float):
+        self.bound = bound
+
+
+# Every core key the tables leave out is added at the end of its section, so a key added in the
+# core needs no Python line.
+CORE: Any = Core()
 CORE_SCHEMA: dict[str, tuple[Any, ...]] = {row[0]: row for row in servo_schema()}
-# Where the front refuses more than the core (an earlier, clearer error on a value the model
-# cannot mean): a tighter lower bound, never a looser one (tests/test_core_exports.py checks).
-FRONT_BOUNDS: dict[str, dict[str, float]] = {
-    "plant.w": {"gt": 0}, "plant.cd": {"gt": 0}, "plant.kv": {"gt": 0},
-    "controller.model.k": {"ge": 0}, "controller.model.b": {"ge": 0}, "controller.model.ctl": {"ge": 0},
-    "controller.kaw": {"ge": 0}, "reference.frequency": {"ge": 0}, "reference.t0": {"ge": 0},
-    **{f"{s}.{k}": {"ge": 0} for s in ("disturbance", "flow_disturbance") for k in ("frequency", "step_time")},
-    "pump.q_scale": {"ge": 0},
-}
 
 
-def core_num(key: str) -> Num:
-    """The schema entry of a core numeric key: its default and bound from the core."""
+def _core_lower(key: str) -> tuple[float, bool]:
+    _, _, lower, inclusive, _, _ = CORE_SCHEMA[key]
+    return lower, inclusive
+
+
+def _pair(key: str) -> str | None:
+    """The same key of the other of the plant and the controller's model (``plant.w`` and
+    ``controller.model.w``), or None."""
+    for a, b in (("plant.", "controller.model."), ("controller.model.", "plant.")):
+        if key.startswith(a) and key[len(a):] in PLANT_MODEL and b + key[len(a):] in CORE_SCHEMA:
+            return b + key[len(a):]
+    return None
+
+
+def core_num(key: str, front: Mapping[str, float] | None = None) -> Num:
+    """The schema entry of a core numeric key: its default and bound from the core, or the
+    front's tighter bound ``front``. The plant and the controller's model share one bound per
+    key, the tighter of the core's two (the core checks the plant's and the model's apart)."""
     _, default, lower, inclusive, upper, kind = CORE_SCHEMA[key]
     integer = kind == "int"
     if integer and math.isfinite(upper):  # a small closed range reads as its choices
         return Num(int(default), integer=True, choices=tuple(range(int(lower), int(upper) + 1)))
-    bound = FRONT_BOUNDS.get(key) or ({} if lower == -math.inf else {"ge" if inclusive else "gt": lower})
+    other = _pair(key)
+    if other is not None:
+        lo2, inc2 = _core_lower(other)
+        if lo2 > lower or (lo2 == lower and inclusive and not inc2):
+            lower, inclusive = lo2, inc2
+    bound = dict(front) if front else ({} if lower == -math.inf else {"ge" if inclusive else "gt": lower})
     return Num(int(default) if integer else default, integer=integer, inf=default == math.inf,
                neg_inf=default == -math.inf, **bound)
 
@@ -80,8 +102,9 @@ def _with_core(schema: dict[str, Any]) -> dict[str, Any]:
         d = schema
         for p in path:
             d = d.setdefault(p, {})
-        if d.get(leaf, CORE) is CORE:
-            d[leaf] = core_num(key)
+        entry = d.get(leaf, CORE)
+        if isinstance(entry, Core):
+            d[leaf] = core_num(key, entry.bound)
     schema["plant"]["x0"] = Vec([CORE_SCHEMA[f"plant.x0_{i}"][1] for i in (1, 2, 3)])
     return schema
 
@@ -89,7 +112,26 @@ def _with_core(schema: dict[str, Any]) -> dict[str, Any]:
 # the plant keys the controller's model shares (defaulting to the plant's values)
 PLANT_MODEL = dict.fromkeys(("m", "k", "b", "ap", "beta_e", "vt", "ctl", "w", "rho", "cd", "kv", "ps"), CORE)
 
-SIGNAL = dict.fromkeys(("offset", "amplitude", "frequency", "phase", "step", "step_time"), CORE)
+# What the two-chamber plant reads in place of a load-pressure plant key (docs/model.md): its own
+# pair of keys, where a 0 takes the load-pressure key's value times the factor (the core's
+# ``chambers()``); a factor None: the key is not read at all. A change of the load-pressure key
+# alone then moves nothing (ServoModel.unused), and the linearisation reads the same values.
+TWO_CHAMBER_READS: dict[str, tuple[str, tuple[str, str], float | None]] = {
+    "ap": ("areas", ("aa", "ab"), 1.0), "vt": ("volumes", ("va0", "vb0"), 0.5), "ctl": ("leakage", ("cil", "cel"), None)}
+
+
+def two_chamber_value(plant: Mapping[str, Any], key: str) -> float:
+    """The value the two-chamber plant uses for ``plant.KEY`` (``aa``: ``plant.aa``, or
+    ``plant.ap`` when 0), from a resolved scenario's ``plant`` table."""
+    for src, (_, pair, factor) in TWO_CHAMBER_READS.items():
+        if key in pair and factor is not None:
+            v = float(plant[key])
+            return v if v > 0 else factor * float(plant[src])
+    return float(plant[key])
+
+
+SIGNAL = {"offset": CORE, "amplitude": CORE, "frequency": Core(ge=0), "phase": CORE, "step": CORE,
+          "step_time": Core(ge=0)}
 
 SERVO_SCHEMA: dict[str, Any] = _with_core({
     "model": Text("servo", ("servo", "pump-fed")),
@@ -115,22 +157,43 @@ SERVO_SCHEMA: dict[str, Any] = _with_core({
         "l3": CORE, "velocity": Text("levant", ("levant", "measured")),
         "levant_order": CORE, "levant_l": CORE,
         "eps": CORE, "supply": Text("nominal", ("nominal", "measured")),
-        "kp": CORE, "ki": CORE, "kd": CORE, "tf": CORE, "kaw": CORE,
+        "kp": CORE, "ki": CORE, "kd": CORE, "tf": CORE, "kaw": Core(ge=0),
         "u": Tbl("u", {"t": [0.0], "u": [0.0]}),
         "model": dict(PLANT_MODEL),
     },
     "reference": {
         "kind": Text("sine", ("sine", "smooth-step", "constant", "filtered")),
-        "amplitude": CORE, "frequency": CORE, "offset": CORE, "phase": CORE,
-        "from": CORE, "to": CORE, "t0": CORE, "duration": CORE,
+        "amplitude": CORE, "frequency": Core(ge=0), "offset": CORE, "phase": CORE,
+        "from": CORE, "to": CORE, "t0": Core(ge=0), "duration": CORE,
         "value": CORE, "omega": CORE, "table": Tbl("y", {"t": [0.0], "y": [0.0]}),
     },
     "disturbance": dict(SIGNAL),
     "flow_disturbance": dict(SIGNAL),
     "noise": {"position_std": CORE, "position_bound": CORE, "position_quant": CORE, "seed": CORE},
-    "pump": {"c2": CORE, "vs": CORE, "beta": CORE, "q_scale": CORE, "flow": Tbl("q", {"t": [0.0], "q": [1e-3]})},
+    "pump": {"c2": CORE, "vs": CORE, "beta": CORE, "q_scale": Core(ge=0), "flow": Tbl("q", {"t": [0.0], "q": [1e-3]})},
 })
 PLANT_MODEL = {k: SERVO_SCHEMA["plant"][k] for k in PLANT_MODEL}
+
+
+def _front_bounds() -> dict[str, dict[str, float]]:
+    """Where the front's bound is tighter than the core's own (read from the schema above)."""
+    out = {}
+    for key, (_, _, lower, inclusive, _, _) in CORE_SCHEMA.items():
+        spec: Any = SERVO_SCHEMA
+        for p in key.split("."):
+            spec = spec.get(p) if isinstance(spec, dict) else None
+        if not isinstance(spec, Num) or spec.choices is not None:
+            continue
+        bound = {"gt": spec.gt} if spec.gt is not None else {"ge": spec.ge} if spec.ge is not None else {}
+        core = {} if lower == -math.inf else {"ge" if inclusive else "gt": lower}
+        if bound != core:
+            out[key] = bound
+    return out
+
+
+#: The keys whose front bound is tighter than the core's: declared beside the key (``Core(ge=0)``),
+#: or the bound the plant shares with the controller's model.
+FRONT_BOUNDS: dict[str, dict[str, float]] = _front_bounds()
 
 # keys that only Python reads (never sent to the Rust core)
 PYTHON_KEYS = ("sim.force",)
@@ -267,13 +330,16 @@ class ServoModel(Model):
         p = resolved["plant"]
         if p["cylinder"] != "two-chamber":
             return None
-        head, tail = "changes nothing: the two-chamber plant's ", "; the controller's is controller.model.{k}"
-        if key == "plant.ctl":
-            return head + "leakage is plant.cil and plant.cel" + tail.format(k="ctl")
-        if key == "plant.ap" and p["aa"] > 0 and p["ab"] > 0:
-            return head + "areas are plant.aa and plant.ab (ap only stands in for a 0)" + tail.format(k="ap")
-        if key == "plant.vt" and p["va0"] > 0 and p["vb0"] > 0:
-            return head + "volumes are plant.va0 and plant.vb0 (vt/2 only stands in for a 0)" + tail.format(k="vt")
+        leaf = key[len("plant."):]
+        if not key.startswith("plant.") or leaf not in TWO_CHAMBER_READS:
+            return None
+        what, (a, b), factor = TWO_CHAMBER_READS[leaf]
+        head, tail = "changes nothing: the two-chamber plant's ", f"; the controller's is controller.model.{leaf}"
+        if factor is None:
+            return head + f"{what} is plant.{a} and plant.{b}" + tail
+        if p[a] > 0 and p[b] > 0:
+            stand = leaf if factor == 1 else f"{leaf}/{1 / factor:g}"
+            return head + f"{what} are plant.{a} and plant.{b} ({stand} only stands in for a 0)" + tail
         return None
 
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
