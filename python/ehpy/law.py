@@ -16,15 +16,16 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from ._core import ServoStepper
+from ._core import SERVO_METRICS, ServoStepper
 from .errors import ScenarioError
-from .result import BatchResult, Result
-from .scenario import Scenario
 from .status import LAW_ERROR  # status of a run whose law raised (docs/status.md)
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
 
 __all__ = ["LAW_ERROR", "LAW_MARKER", "LawError", "is_law_spec", "law_name", "load_law", "run_law", "tell_period"]
 
@@ -165,19 +166,17 @@ def _signal(key: str, col: list[Any], n: int, name: str, times: list[float]) -> 
 
 def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.ndarray], n: int, keep: bool,
             threads: int | None = None, first_index: int = 0, batch: bool = True,
-            name: str | None = None) -> Result | BatchResult:
-    """Runs ``law`` on a servo scenario: one run (``batch`` False: a :class:`Result`, and the law
-    reads floats) or N (a :class:`BatchResult`; the law reads (N,) arrays).
+            name: str | None = None) -> dict[str, Any]:
+    """Steps ``law`` on a servo scenario in the core's stepper: one run (``batch`` False; the
+    law reads floats) or N (the law reads (N,) arrays). Returns what the core returns (``t``,
+    ``traj``, ``metrics``, ``invalid``) and the law's own signals (``law_signals``), from which
+    the model builds the Result: call it through ``Model.run(sc, controller=law)`` or
+    ``Model.batch(..., controller=law)``. ``overrides`` are by the core's keys (the model has
+    split a ``plant+model.`` key).
 
     A law that raises ends the run: one run raises :class:`LawError`; in a batch every run
     still going gets status 5 and the message in ``invalid``.
     """
-    from .models.base import columns
-    from .models.servo import SERVO_METRICS, SERVO_SIGNALS, ServoModel, blank_unobserved, both_keys
-
-    if not isinstance(sc.model_impl, ServoModel):
-        raise ScenarioError(sc.source, "model", sc.model, "a law written in Python drives a servo scenario"
-                            " (model = \"servo\" or \"pump-fed\")")
     if not callable(law):
         raise TypeError(f"controller must be callable (a function or an object with __call__), got {type(law).__name__}")
     cp = float(sc.get("sim.control_period"))
@@ -187,11 +186,8 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
     name = name or law_name(law)
     tell_period(law, cp)
     numbers, texts, tables = sc.core_args()
-    core: dict[str, np.ndarray] = {}
-    for k, v in overrides.items():
-        for ck in both_keys(k) or (k,):
-            core[ck] = v
-    values = columns(core, n) if core else np.zeros((n, 0))
+    core = dict(overrides)
+    values = np.ascontiguousarray(np.column_stack(list(core.values()))) if core else np.zeros((n, 0))
     scalar = not batch
     md: dict[str, Any] | None = {} if scalar else None
     rd: dict[str, Any] | None = {} if scalar else None
@@ -260,27 +256,17 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
             t = advance(_check_u(u, n, name, tk))
     if failure is not None:
         st.stop(LAW_ERROR)
-    res = st.finish()
-    res["metrics"] = blank_unobserved(sc.resolved, res["metrics"])
+    res = dict(st.finish())
     law_signals: dict[str, np.ndarray] = {}
     if extra_t:
         law_signals["t"] = np.asarray(extra_t)
         for k, col in extras.items():
             a = _signal(k, col, n, name, extra_t)  # (T, N)
             law_signals[k] = a[:, 0] if scalar else a.T
-    if scalar:
-        traj = res["traj"][0]
-        signals = {s: traj[i] for i, s in enumerate(SERVO_SIGNALS)}
-        row = res["metrics"][0]
-        metrics = {s: float(row[i]) for i, s in enumerate(SERVO_METRICS)}
-        r1 = Result(res["t"], signals, metrics, int(metrics["status"]), sc.to_toml(), sc.model,
-                    sc.model_impl.statuses)
-        r1.law_signals = law_signals  # type: ignore[attr-defined]
-        return r1
     invalid = list(res["invalid"])
     if failure is not None:
         status = res["metrics"][:, SERVO_METRICS.index("status")]
         invalid += [(i, failure) for i in np.flatnonzero(status == LAW_ERROR)]
-    b = BatchResult(dict(overrides), res["metrics"], res["t"], res["traj"], invalid, SERVO_METRICS, SERVO_SIGNALS)
-    b.law_signals = law_signals  # type: ignore[attr-defined]
-    return b
+    res["invalid"] = invalid
+    res["law_signals"] = law_signals
+    return res

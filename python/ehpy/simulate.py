@@ -11,6 +11,7 @@ import numpy as np
 
 from . import guidance
 from .errors import ScenarioError
+from .models import MODELS
 from .models.servo import SERVO_METRICS, SERVO_SIGNALS
 from .result import BatchResult, Result
 from .scenario import Scenario
@@ -20,6 +21,14 @@ from .status import INVALID
 __all__ = ["SERVO_METRICS", "SERVO_SIGNALS", "BatchResult", "simulate", "simulate_batch"]
 
 KEEP = ("metrics", "trajectories")
+
+
+def _takes_law(sc: Scenario) -> None:
+    """Refuses ``controller=`` on a scenario whose model runs no law written in Python."""
+    if not sc.model_impl.python_laws:
+        names = " or ".join(f'"{n}"' for n, m in MODELS.items() if m.python_laws)
+        raise ScenarioError(sc.source, "model", sc.model, f"a law written in Python drives a scenario of "
+                            f"model = {names} only")
 
 
 def _as_scenario(sc: Scenario | str | os.PathLike) -> Scenario:
@@ -82,10 +91,8 @@ def simulate(scenario: Scenario | str | os.PathLike, *, force: bool | None = Non
     sc = _as_scenario(scenario)
     if controller is not None:
         # the guidance analyses the scenario's own law; a Python law is the user's to judge
-        from .law import run_law
-        out = run_law(sc, controller, {}, 1, True, 1, batch=False)
-        assert isinstance(out, Result)
-        return out
+        _takes_law(sc)
+        return sc.model_impl.run(sc, controller=controller)  # type: ignore[call-arg]
     guidance.enforce(sc, force, stacklevel=2)
     return sc.model_impl.run(sc)
 
@@ -220,9 +227,9 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
         def cb(d: int) -> None:
             bar.update(d - bar.n)
     if controller is not None:
-        from .law import run_law
-        out = run_law(sc, controller, cols, n, want, threads, int(first_index))
-        assert isinstance(out, BatchResult)
+        _takes_law(sc)
+        out = model.batch(sc, cols, n, want, threads, None, int(first_index),
+                          controller=controller)  # type: ignore[call-arg]
         if cb is not None:
             cb(n)
         if bar is not None:

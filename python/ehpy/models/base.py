@@ -90,14 +90,20 @@ class Model(abc.ABC):
         ...
 
     # --- runs -------------------------------------------------------------------------------
+    #: Whether :meth:`run` and :meth:`batch` take ``controller=``: a law written in Python
+    #: (docs/laws.md) in place of the scenario's own, whose runs the model builds as its own.
+    python_laws = False
+
     @abc.abstractmethod
     def run(self, sc: Scenario) -> Result:
+        """One run (a model with :attr:`python_laws` takes ``controller=`` too)."""
         ...
 
     @abc.abstractmethod
     def batch(self, sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep: bool, threads: int | None,
               progress: Callable[[int], None] | None, first_index: int) -> BatchResult:
-        """N runs, ``overrides`` already checked against :meth:`batch_keys`."""
+        """N runs, ``overrides`` already checked against :meth:`batch_keys` (a model with
+        :attr:`python_laws` takes ``controller=`` too)."""
         ...
 
     @abc.abstractmethod

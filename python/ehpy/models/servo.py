@@ -345,34 +345,52 @@ class ServoModel(Model):
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
         return to_core(resolved)
 
-    def run(self, sc: Scenario) -> Result:
+    # a law written in Python (docs/laws.md) runs in the core's stepper (ehpy.law); the Result
+    # is built here either way, so both runs have the same signals and metrics
+    python_laws = True
+
+    def run(self, sc: Scenario, controller: Any = None) -> Result:
         self.check_fits(sc, 1, True)
-        numbers, texts, tables = sc.core_args()
-        out = simulate_servo_batch(numbers, texts, tables, [], np.zeros((1, 0)), True, 1)
+        if controller is not None:
+            from ..law import run_law
+            out = run_law(sc, controller, {}, 1, True, 1, batch=False)
+        else:
+            numbers, texts, tables = sc.core_args()
+            out = simulate_servo_batch(numbers, texts, tables, [], np.zeros((1, 0)), True, 1)
         traj = out["traj"][0]
         names = self.signal_names(sc.resolved)
         signals = {name: traj[i] for i, name in enumerate(SERVO_SIGNALS) if name in names}
         row = blank_unobserved(sc.resolved, out["metrics"])[0]
         metrics = {name: float(row[i]) for i, name in enumerate(SERVO_METRICS)}
-        return Result(out["t"], signals, metrics, int(metrics["status"]), sc.to_toml(), sc.model, self.statuses)
+        r = Result(out["t"], signals, metrics, int(metrics["status"]), sc.to_toml(), sc.model, self.statuses)
+        if controller is not None:
+            r.law_signals = out["law_signals"]  # type: ignore[attr-defined]
+        return r
 
     def batch(self, sc: Scenario, overrides: dict[str, np.ndarray], n: int, keep: bool, threads: int | None,
-              progress: Callable[[int], None] | None, first_index: int) -> BatchResult:
-        numbers, texts, tables = sc.core_args()
+              progress: Callable[[int], None] | None, first_index: int, controller: Any = None) -> BatchResult:
         core: dict[str, np.ndarray] = {}
         for k, v in overrides.items():
             for ck in both_keys(k) or (k,):
                 if ck in core:
                     raise ScenarioError(sc.source, k, "override", f"moves {ck}, which is overridden too; keep one")
                 core[ck] = v
-        out = simulate_servo_batch(numbers, texts, tables, list(core), columns(core, n), keep, threads,
-                                   progress, None, int(first_index))
+        if controller is not None:
+            from ..law import run_law
+            out = run_law(sc, controller, core, n, keep, threads, first_index)
+        else:
+            numbers, texts, tables = sc.core_args()
+            out = simulate_servo_batch(numbers, texts, tables, list(core), columns(core, n), keep, threads,
+                                       progress, None, int(first_index))
         names = self.signal_names(sc.resolved)
         traj = out["traj"]
         if traj is not None and len(names) < len(SERVO_SIGNALS):
             traj = traj[:, [i for i, s in enumerate(SERVO_SIGNALS) if s in names]]
-        return BatchResult(overrides, blank_unobserved(sc.resolved, out["metrics"]), out["t"], traj, out["invalid"],
-                           SERVO_METRICS, tuple(names))
+        b = BatchResult(overrides, blank_unobserved(sc.resolved, out["metrics"]), out["t"], traj, out["invalid"],
+                        SERVO_METRICS, tuple(names))
+        if controller is not None:
+            b.law_signals = out["law_signals"]  # type: ignore[attr-defined]
+        return b
 
     def batch_keys(self, resolved: Mapping[str, Any]) -> list[str]:
         return sorted([*SERVO_NUMERIC_KEYS, *(BOTH + k for k in PLANT_MODEL)])
