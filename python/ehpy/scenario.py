@@ -24,7 +24,7 @@ from .schema import Bool, Num, Tbl, Text, Vec
 
 # names kept for code that imported them from here
 __all__ = ["MODELS", "PLANT_MODEL", "SERVO_SCHEMA", "Bool", "Num", "Scenario", "Tbl", "Text", "Vec",
-           "builtin_names", "builtin_text", "dumps_toml", "to_core"]
+           "builtin_names", "builtin_text", "dumps_toml", "load_scenario_arg", "to_core"]
 
 MODELS = tuple(_MODELS)
 
