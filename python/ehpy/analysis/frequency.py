@@ -105,12 +105,8 @@ class FrequencyResponse:
 
     def plot(self, path: str | os.PathLike[str], title: str = "") -> None:
         """Writes :meth:`figure` as a .png."""
-        import matplotlib.pyplot as plt
-
-        from ..result import atomic_write
-        fig = self.figure(title)
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
-        plt.close(fig)
+        from ..plots.bode import save_png
+        save_png(self.figure(title), path)
 
 
 def _fit_sine(t: np.ndarray, y: np.ndarray, w: float) -> tuple[complex, float]:
@@ -293,7 +289,7 @@ def cmd_frequency_response(args: Any) -> int:
 
 
 def _frequency_response_cmd(args: Any, law: Any) -> int:
-    from ..cli import _scenario
+    from ..scenario import load_scenario_arg as _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)

@@ -321,7 +321,8 @@ def _bare_point(sc: Scenario, x3: float, xv: float, u: float) -> OperatingPoint:
 
 def _areas(p: dict[str, Any]) -> tuple[float, float]:
     """The two-chamber cylinder's (aA, aB) (0 = plant.ap)."""
-    return p["aa"] or p["ap"], p["ab"] or p["ap"]
+    from ..models.servo import two_chamber_value
+    return two_chamber_value(p, "aa"), two_chamber_value(p, "ab")
 
 
 def _fd_scenario(sc: Scenario, op: OperatingPoint) -> Scenario:
@@ -1118,12 +1119,8 @@ def bode_figure(sc: Scenario | str | os.PathLike[str], loop: str = "closed", at:
 def bode_plot(sc: Scenario | str | os.PathLike[str], path: str | os.PathLike[str], loop: str = "closed",
               at: float = 0.0, *, controller: Any = None) -> None:
     """Writes a Bode plot (.png): y/yd of the closed loop, or u → y of the plant."""
-    import matplotlib.pyplot as plt
-
-    from ..result import atomic_write
-    fig = bode_figure(sc, loop, at, controller=controller)
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
-    plt.close(fig)
+    from ..plots.bode import save_png
+    save_png(bode_figure(sc, loop, at, controller=controller), path)
 
 
 def cli_law(spec: str | None) -> Any:
@@ -1156,7 +1153,7 @@ def cmd_linearize(args: Any) -> int:
 
 
 def _linearize_cmd(args: Any, law: Any) -> int:
-    from ..cli import _scenario
+    from ..scenario import load_scenario_arg as _scenario
     if args.plot is not None and not str(args.plot).endswith(".png"):
         raise ScenarioError("--plot", "--plot", args.plot, "the file must end in .png")
     sc = _scenario(args.scenario, args.set)
