@@ -370,7 +370,12 @@ def test_metrics_against_saved_trajectory(changes):
         "rms_vhat_err": math.sqrt(np.mean((r["v_hat"] - r["x2"])[keep] ** 2)),
         "rms_dhat_err": math.sqrt(np.mean((r["d_hat"] - r["d"])[keep] ** 2)),
     }
+    if sc.get("controller.kind") != "backstepping-dob":
+        want["rms_dhat_err"] = math.nan  # no observer, so nothing estimated: the metric is empty
     for k, v in want.items():
+        if math.isnan(v):
+            assert math.isnan(r.metrics[k]), (k, r.metrics[k])
+            continue
         assert math.isclose(r.metrics[k], v, rel_tol=1e-9, abs_tol=1e-300), (k, r.metrics[k], v)
 
 

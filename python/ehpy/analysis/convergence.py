@@ -190,14 +190,17 @@ def _quiet(fn: Any, *args: Any) -> Any:
 
 
 def cmd_convergence(args: argparse.Namespace) -> int:
-    from ..cli import _scenario, not_ok
-    sc = _scenario(args.scenario, args.set)
+    import sys
+
+    from ..scenario import load_scenario_arg
+    sc = load_scenario_arg(args.scenario, args.set)
     c = convergence(sc, threads=args.threads)
     for line in c.lines():
         print(line)
     if not c.ok:
         i = int(np.flatnonzero(c.status != OK)[0])
-        return not_ok(int(c.status[i]), sc.model_impl.statuses.text(int(c.status[i])), None)
+        print(f"ehpy: status {int(c.status[i])} ({sc.model_impl.statuses.text(int(c.status[i]))})", file=sys.stderr)
+        return 3  # a valid input whose outcome is not ok
     return 0
 
 

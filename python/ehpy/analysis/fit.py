@@ -112,6 +112,8 @@ def _clean(v: Any) -> Any:
 # why a value of fit.json can be null (strict JSON has no NaN or Infinity)
 FIT_NULLS = {"std_errors": "unbounded: the key is not identifiable from these data (J^T J is singular, e.g. "
                            "under a constant u); see notes",
+             "covariance": "unbounded: a key is not identifiable from these data (J^T J is singular); see notes",
+             "residual_checks": "not defined for this residual (no samples of either sign to count runs of)",
              "rms_residual": "the replay at the estimates failed",
              "cost": "the replay at the estimates failed"}
 
