@@ -13,6 +13,7 @@ import pytest
 API = [
     "ehpy.Scenario", "ehpy.Scenario.load", "ehpy.Scenario.loads", "ehpy.Scenario.builtin",
     "ehpy.Scenario.from_arg", "ehpy.Scenario.replace", "ehpy.Scenario.get", "ehpy.Scenario.to_toml",
+    "ehpy.Network", "ehpy.Network.node", "ehpy.Network.add", "ehpy.Network.to_dict", "ehpy.Network.scenario",
     "ehpy.simulate", "ehpy.simulate_batch", "ehpy.montecarlo", "ehpy.sensitivity", "ehpy.tune",
     "ehpy.linearize", "ehpy.frequency_response", "ehpy.fit",
     "ehpy.Result", "ehpy.Result.status_text", "ehpy.Result.save", "ehpy.Result.to_pandas",

@@ -18,12 +18,14 @@ from .analysis.fit import fit
 from .analysis.frequency import frequency_response
 from .analysis.linear import linearize
 from .errors import ScenarioError
+from .network import Network
 from .result import Result
 from .scenario import Scenario
 from .simulate import BatchResult, simulate, simulate_batch
 
 __all__ = [
     "BatchResult",
+    "Network",
     "Result",
     "Scenario",
     "ScenarioError",

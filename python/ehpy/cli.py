@@ -132,11 +132,11 @@ def check_out_dir(opt: str, path: str | os.PathLike[str]) -> None:
 
 def _check_outputs(args: argparse.Namespace) -> None:
     """Every subcommand's --threads, --plot file and --out folder, checked before any work
-    (simulate and montecarlo check their own files)."""
+    (simulate, montecarlo and network check their own files)."""
     threads = getattr(args, "threads", None)
     if threads is not None and threads < 1:
         raise ScenarioError("--threads", "", threads, "must be an integer >= 1")
-    if args.command in ("simulate", "montecarlo"):
+    if args.command in ("simulate", "montecarlo", "network"):
         return
     if getattr(args, "plot", None):
         check_out_file("--plot", args.plot)
@@ -320,7 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
 # subcommands whose module needs more than the core: (module, parser function, name, help)
 SUBCOMMANDS = (("study", "add_montecarlo_parser", "montecarlo", "run a Monte-Carlo study"),
                ("reproduce", "add_reproduce_parser", "reproduce", "the paper's figures and a report"),
-               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"))
+               ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"),
+               ("network", "add_parsers", "network", "networks: draw one"))
 _PIP = {"SALib": "SALib", "yaml": "pyyaml", "sklearn": "scikit-learn"}
 
 

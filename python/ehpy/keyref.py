@@ -8,6 +8,7 @@ import math
 from collections.abc import Iterator, Mapping
 from typing import Any
 
+from .schema import Text
 from .units import DOC
 
 __all__ = ["describe", "drift", "flatten", "load_schemas", "rows"]
@@ -17,13 +18,24 @@ SECTIONS_LISTED = {"circuit": {"cylinder": "cylinder[i]"}}
 
 def load_schemas() -> dict[str, Mapping[str, Any]]:
     """{model family: schema}; the only import of the package's schema locations."""
+    from .components import COMPONENTS
     from .models.circuit import SCHEMA, VALVE_KEYS
+    from .models.network import FLUID, NODE, SIM
     from .models.servo import SERVO_SCHEMA
 
     circuit = dict(SCHEMA)
     # a [[cylinder]] table may carry its own valve keys (else the [valve] ones)
     circuit["cylinder"] = {**SCHEMA["cylinder"], **{k: ("inherit", SCHEMA["valve"][k]) for k in VALVE_KEYS}}
-    return {"servo": SERVO_SCHEMA, "circuit": circuit}
+    node = {**NODE, "beta_e": ("inherit", NODE["beta_e"], "fluid.beta_e")}
+    out: dict[str, Mapping[str, Any]] = {"servo": SERVO_SCHEMA, "circuit": circuit, "network": {
+        "model": Text("network", ("network",)), "sim": SIM, "fluid": FLUID, "node": {"NAME": node},
+        "network": {"NAME": {"type": Text("", tuple(COMPONENTS)), "ports": ("ports", "")}}}}
+    for typ, comp in COMPONENTS.items():
+        ports = ", ".join(f'{p} = "NODE"' for p in comp.ports)
+        params: dict[str, Any] = {"ports": ("ports", "{ " + ports + " }")}
+        params.update({k: par.schema() for k, par in comp.params.items()})
+        out[f"network/{typ}"] = {"network": {"NAME": params}}
+    return out
 
 
 def flatten(family: str, schema: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -45,7 +57,10 @@ def _g(x: float) -> str:
 
 def describe(spec: Any) -> tuple[str, str]:
     """(default, allowed) of one schema entry, read from the entry itself."""
+    if isinstance(spec, tuple) and spec[0] == "ports":
+        return "-", "required" + (f": {spec[1]}" if spec[1] else "")
     inherit = isinstance(spec, tuple) and spec[0] == "inherit"
+    inherit_from = spec[2] if inherit and len(spec) > 2 else "the [valve] value"
     if inherit:
         spec = spec[1]
     cls = type(spec).__name__
@@ -62,8 +77,14 @@ def describe(spec: Any) -> tuple[str, str]:
             allowed = kind
         if spec.inf:
             allowed += ", or inf"
+    elif cls == "Sig":
+        default = _g(spec.default)
+        bound = spec.value
+        allowed = ("number" if bound.gt is None and bound.ge is None else
+                   f"number {'>' if bound.gt is not None else '≥'} {_g(bound.gt if bound.gt is not None else bound.ge)}")
+        allowed += ", table {t, NAME} or {sine}"
     elif cls == "Text":
-        default = f'"{spec.default}"'
+        default = f'"{spec.default}"' if spec.default else "required"
         allowed = " | ".join(f'"{c}"' for c in spec.choices)
     elif cls == "Bool":
         default = "true" if spec.default else "false"
@@ -78,7 +99,7 @@ def describe(spec: Any) -> tuple[str, str]:
     else:
         raise TypeError(f"unknown schema entry {spec!r}")
     if inherit:
-        default = "the [valve] value"
+        default = inherit_from
     return default, allowed
 
 

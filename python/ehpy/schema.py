@@ -11,7 +11,7 @@ from typing import Any
 
 from .errors import ScenarioError
 
-__all__ = ["Bool", "Num", "Tbl", "Text", "Vec", "did_you_mean", "in_range", "range_text", "resolve_section"]
+__all__ = ["Bool", "Num", "Sig", "Tbl", "Text", "Vec", "did_you_mean", "in_range", "range_text", "resolve_section"]
 
 
 def did_you_mean(key: str, known: Any) -> str:
@@ -157,6 +157,60 @@ class Tbl:
         if any(b < a for a, b in zip(t, t[1:])):
             raise ScenarioError(source, f"{key}.t", t, "times must not decrease")
         return {"t": t, self.col: y}
+
+
+class Sig:
+    """A number or a signal of time: a number (a constant), a piecewise-linear table
+    ``{t = [...], NAME = [...]}`` with any one value column (a repeated time is a step), or a sine
+    ``{sine = {amplitude, frequency, offset}}`` (frequency in Hz). ``value`` bounds every value the
+    signal takes (each table value; offset ± amplitude)."""
+
+    SINE = ("amplitude", "frequency", "offset")
+
+    def __init__(self, default: float, value: Num):
+        self.default, self.value = default, value
+
+    def allowed(self) -> str:
+        return ("must be a number, a table {t = [...], NAME = [...]} (t not decreasing) or "
+                "{sine = {amplitude, frequency, offset}}")
+
+    def check(self, source: str, key: str, v: Any) -> Any:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return self.value.check(source, key, v)
+        if not isinstance(v, dict):
+            raise ScenarioError(source, key, v, self.allowed())
+        if set(v) == {"sine"}:
+            s = v["sine"]
+            if not isinstance(s, dict):
+                raise ScenarioError(source, f"{key}.sine", s, "must be a table {amplitude, frequency, offset}")
+            for k in s:
+                if k not in self.SINE:
+                    raise ScenarioError(source, f"{key}.sine.{k}", s[k], "unknown key" + did_you_mean(k, self.SINE)
+                                        + " allowed: " + ", ".join(self.SINE))
+            for k in ("amplitude", "frequency"):
+                if k not in s:
+                    raise ScenarioError(source, f"{key}.sine", s, f"needs {k}")
+            amp = Num(0.0).check(source, f"{key}.sine.amplitude", s["amplitude"])
+            freq = Num(0.0, ge=0).check(source, f"{key}.sine.frequency", s["frequency"])
+            off = Num(0.0).check(source, f"{key}.sine.offset", s.get("offset", 0.0))
+            for x in (off - abs(amp), off + abs(amp)):
+                if not in_range(self.value, x):
+                    raise ScenarioError(source, f"{key}.sine", s, f"takes the value {x:g}; the signal must stay "
+                                        f"{range_text(self.value)}")
+            return {"sine": {"amplitude": amp, "frequency": freq, "offset": off}}
+        cols = [k for k in v if k != "t"]
+        if "t" not in v or len(cols) != 1:
+            raise ScenarioError(source, key, v, self.allowed())
+        col = cols[0]
+        tb = Tbl(col).check(source, key, v)
+        t = tb["t"]
+        for a, b, c in zip(t, t[1:], t[2:]):
+            if a == b == c:
+                raise ScenarioError(source, f"{key}.t", t, f"a time may appear at most twice (a step); {a!r} "
+                                    "appears more")
+        for i, y in enumerate(tb[col]):
+            self.value.check(source, f"{key}.{col}[{i}]", y)
+        return tb
 
 
 def resolve_section(schema: Mapping[str, Any], data: Any, source: str, prefix: str) -> dict[str, Any]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from ._core import STATUS as _CORE_STATUS
 
-__all__ = ["CANCELLED", "CIRCUIT", "INVALID", "LAW_ERROR", "NON_FINITE", "OK", "OUT_OF_RANGE", "SERVO", "Status",
+__all__ = ["CANCELLED", "CIRCUIT", "INVALID", "LAW_ERROR", "NETWORK", "NON_FINITE", "OK", "OUT_OF_RANGE", "SERVO", "Status",
            "StatusTable"]
 
 
@@ -50,6 +50,9 @@ def _table(model: str) -> StatusTable:
 
 SERVO = _table("servo")
 CIRCUIT = _table("circuit")
+# a network's codes are the servo's (2: a node pressure left [sim.p_min, sim.p_max]) until the
+# core lists its own
+NETWORK = _table("network") if any(m == "network" for m, *_ in _CORE_STATUS) else SERVO
 
 
 def _code(name: str) -> int:

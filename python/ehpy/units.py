@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["DOC", "METRICS", "SIGNALS", "family_of", "label", "quantity", "unit"]
+__all__ = ["DOC", "METRICS", "SIGNALS", "doc_entry", "family_of", "label", "quantity", "unit"]
 
 # (unit, meaning). "-" for no unit.
 _PLANT = {
@@ -171,14 +171,66 @@ C.update({
 })
 
 
+N = DOC["network"] = {
+    "model": ("-", '"network": components joined at nodes (docs/networks.md)'),
+    "sim.t_end": ("s", "end time of the run"),
+    "sim.dt": ("s", "integration step; every table breakpoint must be a multiple of it"),
+    "sim.method": ("-", "integrator: euler or rk4"),
+    "sim.save_every": ("steps", "store every n-th step (t = 0 included)"),
+    "sim.t_skip": ("s", "metrics are taken over t ≥ t_skip"),
+    "sim.p_min": ("Pa", ("status 2 when a node pressure falls below (default: −0.05 × the highest fixed "
+                         "or initial pressure; none when no pressure is above 0)")),
+    "sim.p_max": ("Pa", "status 2 when a node pressure rises above (default: 1.05 × that highest pressure)"),
+    "sim.force": ("-", "run even when the step-size guidance finds dt unstable for the method"),
+    "fluid.beta_e": ("Pa", "effective bulk modulus of the oil (every node without its own)"),
+    "fluid.rho": ("kg/m³", "oil density (every orifice and valve edge)"),
+    "fluid.p_ref": ("Pa", "absolute pressure of 0 as written (0: pressures are absolute; 1e5 for gauge)"),
+    "node.NAME.volume": ("m³", "the node's own volume (lines, blocks); 0 with no component volume: algebraic"),
+    "node.NAME.p0": ("Pa", "initial pressure"),
+    "node.NAME.beta_e": ("Pa", "bulk modulus of this node's oil"),
+    "node.NAME.pressure": ("Pa", "fixed pressure p(t) (a tank, a supply): a number, a table or a sine"),
+    "network.NAME.type": ("-", "the component type (the tables below)"),
+    "network.NAME.ports": ("-", "each port of the type joined to a node: { PORT = \"NODE\", ... }"),
+}
+
+
+def _fill_network() -> None:
+    from .components import COMPONENTS  # pure data: no model is imported
+    for typ, comp in COMPONENTS.items():
+        d = DOC[f"network/{typ}"] = {"network.NAME.ports": ("-", "ports " + ", ".join(
+            f"{p} ({port.kind})" for p, port in comp.ports.items()) + ": " + comp.meaning)}
+        for k, par in comp.params.items():
+            d[f"network.NAME.{k}"] = (par.unit, par.meaning + (" (a number, a table or a sine)" if par.signal else ""))
+
+
+_fill_network()
+
+
 def family_of(model: str) -> str:
     """The DOC family of a scenario's ``model``."""
-    return "circuit" if model == "circuit" else "servo"
+    return model if model in ("circuit", "network") else "servo"
+
+
+def doc_entry(key: str, model: str, resolved: dict | None = None) -> tuple[str, str] | None:
+    """(unit, meaning) of a key of a scenario as written (``network.V.cd``, ``node.P.p0``), or None."""
+    family = family_of(model)
+    if family == "network" and resolved is not None:
+        p = key.split(".")
+        if len(p) == 3 and p[0] == "node":
+            return DOC["network"].get(f"node.NAME.{p[2]}")
+        if len(p) >= 3 and p[0] == "network" and p[1] in resolved.get("network", {}):
+            if p[2] == "type":
+                return DOC["network"]["network.NAME.type"]
+            typ = resolved["network"][p[1]]["type"]
+            return DOC.get(f"network/{typ}", {}).get(f"network.NAME.{p[2]}")
+    return DOC[family].get(key)
 
 
 def _doc_key(family: str, key: str) -> str:
     """The DOC key of a dotted key as the front spells it: ``cylinder[2].k`` -> ``cylinder[i].k``,
     ``plant.x0_1`` -> ``plant.x0``, ``plant+model.m`` -> ``plant.m``."""
+    if family.startswith("network"):
+        return re.sub(r"^(network|node)\.[A-Za-z]\w*\.", r"\1.NAME.", key)
     key = re.sub(r"^cylinder\[\d+\]\.", "cylinder[i].", key)
     key = re.sub(r"^plant\.x0_[123]$", "plant.x0", key)
     return "plant." + key[len("plant+model."):] if key.startswith("plant+model.") else key
@@ -240,6 +292,13 @@ METRICS: dict[str, tuple[str, str]] = {
     "final_theta": ("rad", "rod tilt at t_end"),
 }
 _PER_CYLINDER = re.compile(r"(.+)_([0-9]+)$")
+# a network's signals and metrics: prefix, then the node or component name
+_NETWORK_SIGNAL = re.compile(r"(max_abs_|max_|min_|final_)?(p|x|v|theta|omega|q|xv|u)_([A-Za-z]\w*)$")
+_NETWORK_QUANTITY = {"p": ("Pa", "pressure at node {}"), "x": ("m", "position of {}"),
+                     "v": ("m/s", "velocity of {}"), "theta": ("rad", "angle of {}"),
+                     "omega": ("rad/s", "angular velocity of {}"), "q": ("m³/s", "flow of {}"),
+                     "xv": ("m", "spool position of {}"), "u": ("V", "command of {}")}
+_NETWORK_STAT = {"max_abs_": "largest |{}|", "max_": "largest {}", "min_": "smallest {}", "final_": "{} at t_end"}
 
 
 def quantity(name: str, family: str = "servo") -> tuple[str, str] | None:
@@ -254,6 +313,13 @@ def quantity(name: str, family: str = "servo") -> tuple[str, str] | None:
             if m.group(1) in table:
                 u, long = table[m.group(1)]
                 return u, f"{long}, cylinder {m.group(2)}"
+    m = _NETWORK_SIGNAL.fullmatch(name)
+    if m:
+        u, long = _NETWORK_QUANTITY[m.group(2)]
+        long = long.format(m.group(3))
+        if m.group(2) == "q" and m.group(3).endswith(("_A", "_B")):
+            long = f"flow of {m.group(3)[:-2]} at port {m.group(3)[-1]}"
+        return u, _NETWORK_STAT[m.group(1)].format(long) if m.group(1) else long
     for fam in (family, *(f for f in DOC if f != family)):
         found = unit(name, fam)
         if found is not None:

@@ -9,12 +9,14 @@ from __future__ import annotations
 from ..errors import ScenarioError
 from .base import Model
 from .circuit import CIRCUIT
+from .network import NETWORK
 from .servo import ServoModel
 
 __all__ = ["MODELS", "Model", "get"]
 
 # the order is the one error messages list them in
-MODELS: dict[str, Model] = {"servo": ServoModel("servo"), "circuit": CIRCUIT, "pump-fed": ServoModel("pump-fed")}
+MODELS: dict[str, Model] = {"servo": ServoModel("servo"), "circuit": CIRCUIT, "pump-fed": ServoModel("pump-fed"),
+                           "network": NETWORK}
 
 
 def get(name: str, source: str = "") -> Model:

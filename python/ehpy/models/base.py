@@ -84,6 +84,10 @@ class Model(abc.ABC):
         shadows), or None; a change of such a key is refused."""
         return None
 
+    def describe(self, resolved: Mapping[str, Any]) -> str:
+        """A few words on the scenario's structure, for study summaries ("circuit, 2 cylinders")."""
+        return self.name
+
     @abc.abstractmethod
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
         """What the core's functions for this model take."""

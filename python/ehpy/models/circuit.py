@@ -430,6 +430,9 @@ class CircuitModel(Model):
                 source: str) -> None:
         set_key(raw, resolved, key, value, source)
 
+    def describe(self, resolved: Mapping[str, Any]) -> str:
+        return f"circuit, {len(resolved['cylinder'])} cylinders" + (", rod" if "rod" in resolved else "")
+
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
         return core_args(resolved)
 

@@ -34,12 +34,11 @@ def _varied_lines(spec: StudySpec, nothing: str) -> list[str]:
 
 
 def _uncontrolled_summary(df: Any, spec: StudySpec, envelope_note: str | None) -> str:
-    """summary.md of a study without controllers (a circuit): failures and p5/p50/p95 of every metric."""
+    """summary.md of a study without controllers (a circuit, a network): failures and p5/p50/p95 of every metric."""
     names = spec.model.statuses.failures()
     L: list[str] = [f"# Monte-Carlo study: {spec.name}", ""]
     L.append(f"- study: `{spec.source}`")
-    L.append(f"- scenario: `{spec.scenario_label}` (circuit, {len(spec.scenario.resolved['cylinder'])} cylinders"
-             + (", rod" if "rod" in spec.scenario.resolved else "") + ")")
+    L.append(f"- scenario: `{spec.scenario_label}` ({spec.model.describe(spec.scenario.resolved)})")
     L.append(f"- {spec.n} samples ({spec.sampler}, seed {spec.seed}) = {spec.n_runs} runs")
     L += _varied_lines(spec, "nothing")
     L.append(f"- metrics over t ≥ {spec.scenario.get('sim.t_skip'):g} s of {spec.scenario.get('sim.t_end'):g} s; "

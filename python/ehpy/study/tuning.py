@@ -153,8 +153,8 @@ def parse(spec: Any) -> TuneSpec:
     for k in raw:
         if k not in TUNE_KEYS:
             raise ScenarioError(source, f"tune.{k}", raw[k], "unknown key; allowed: " + ", ".join(TUNE_KEYS))
-    if spec.circuit:
-        raise ScenarioError(source, "scenario", spec.scenario_label, "a circuit has no controller to tune")
+    if not spec.model.has_controller:
+        raise ScenarioError(source, "scenario", spec.scenario_label, f"a {spec.model.noun} has no controller to tune")
     if spec.sensitivity is not None:
         raise ScenarioError(source, "sensitivity", "", "tune runs on the study's own sample; remove [sensitivity]")
     if len(spec.controllers) != 1:
