@@ -33,7 +33,8 @@ def _walk(tree, prefix=""):  # type: ignore[no-untyped-def]
 
 def test_every_schema_key_has_a_unit_and_a_meaning(keys) -> None:  # type: ignore[no-untyped-def]
     schemas = keys.load_schemas()
-    assert set(schemas) == {"servo", "circuit"}
+    from ehpy.components import COMPONENTS
+    assert set(schemas) == {"servo", "circuit", "network", *(f"network/{t}" for t in COMPONENTS)}
     for family, schema in schemas.items():
         found = [k.replace("cylinder.", "cylinder[i].", 1) if family == "circuit" else k for k in _walk(schema)]
         assert found, family

@@ -181,7 +181,7 @@ def _every_key(arg: str) -> str:
     """A scenario with every key written out, each with its unit and meaning as a comment."""
     from ._toml import dumps
     from .scenario import Scenario
-    from .units import DOC, family_of
+    from .units import doc_entry
     sc = Scenario.from_arg(arg)
     data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in sc.resolved.items()}
     foot = []
@@ -195,10 +195,8 @@ def _every_key(arg: str) -> str:
         foot = ["# [controller.model]: the plant the controller and observers assume; every key not set there",
                 "# is the [plant] value (docs/keys.md: plant.m moves the true plant, controller.model.m the",
                 "# controller's model, plant+model.m both)."]
-    doc = DOC[family_of(sc.model)]
-
     def note(key: str) -> str | None:
-        entry = doc.get(key)
+        entry = doc_entry(key, sc.model, sc.resolved)
         if entry is None:
             return None
         unit, meaning = entry
