@@ -9,7 +9,8 @@ from ehpy.models import MODELS, get
 
 SHORT = {"servo": ("paper", {"sim.t_end": 0.05, "sim.t_skip": 0.0}),
          "pump-fed": ("pump-fed", {"sim.t_end": 0.05, "sim.t_skip": 0.0}),
-         "circuit": ("hydcyl4", {})}
+         "circuit": ("hydcyl4", {}),
+         "network": ("pump-valve-cylinder", {"sim.t_end": 0.01})}
 
 
 @pytest.mark.parametrize("name", list(MODELS))
