@@ -4,7 +4,7 @@ A study file gains one table::
 
     [sensitivity]
     method = "sobol"                    # "sobol" (Saltelli design; S1 and ST with confidence intervals) | "morris"
-    metrics = ["rmse_e", "max_abs_e"]   # default: rmse_e and max_abs_e (a circuit: its first two metrics)
+    metrics = ["rmse_e", "max_abs_e"]   # default: rmse_e and max_abs_e (a circuit: its first two metrics; a network: its headline ones)
     second_order = true                 # sobol: n·(2D + 2) runs (S2 in sensitivity.md); false: n·(D + 2)
     levels = 4                          # morris: grid levels
     resamples = 200                     # bootstrap resamples of the confidence intervals
@@ -138,7 +138,8 @@ def parse(raw: Any, spec: Any) -> Design:
     if not spec.vary:
         raise ScenarioError(source, "sensitivity", dict(raw), "needs at least one key in [vary]")
     names = [m for m in spec.metric_names if m not in ("status", "t_stop")]
-    default = ["rmse_e", "max_abs_e"] if not spec.circuit else names[:2]
+    default = (["rmse_e", "max_abs_e"] if spec.model.has_controller else names[:2] if spec.circuit
+               else spec.model.headline_metrics(spec.scenario.resolved))
     metrics = raw.get("metrics", default)
     if isinstance(metrics, str):
         metrics = [metrics]
