@@ -268,18 +268,27 @@ class Reference:
                        maxiter=500)
             p[self.alg[0]] = x
             return p
+        # damped Newton on a finite-difference Jacobian (steps of at least 1 Pa: flows of
+        # conductances ~1e-12 m³/(s·Pa) must not cancel to zero in the difference)
         x = np.full(len(self.alg), float(np.mean(list(p.values()))) if p else 0.0)
+        r = resid(x)
         for _ in range(200):
-            r = resid(x)
             J = np.empty((len(x), len(x)))
             for j in range(len(x)):
-                h = 1e-7 * max(abs(x[j]), scale * 1e-3)
+                h = max(1e-7 * abs(x[j]), 1.0)
                 e = x.copy()
                 e[j] += h
                 J[:, j] = (resid(e) - r) / h
-            step = np.linalg.solve(J, -r)
-            x = x + step
-            if np.max(np.abs(step)) < 1e-13 * scale:
+            step = np.linalg.lstsq(J, -r, rcond=None)[0]
+            lam, best = 1.0, float(np.max(np.abs(r)))
+            while lam > 1e-6:
+                xn = x + lam * step
+                rn = resid(xn)
+                if float(np.max(np.abs(rn))) < best or lam < 2e-6:
+                    break
+                lam *= 0.5
+            x, r = xn, rn
+            if np.max(np.abs(lam * step)) <= 1e-15 * scale:
                 break
         p.update(zip(self.alg, x))
         return p

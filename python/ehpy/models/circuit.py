@@ -55,6 +55,7 @@ __all__ = [
     "SCHEMA",
     "CircuitModel",
     "G",
+    "as_network",
     "batch_columns",
     "batch_keys",
     "core_args",
@@ -258,6 +259,48 @@ def simulate(resolved: Mapping[str, Any], source: str) -> Any:
     out.pop("t_stop")
     signals = {k: np.asarray(v) for k, v in out.items()}
     return Result(t, signals, metrics, status, dumps_toml(resolved), "circuit", CIRCUIT_STATUS)
+
+
+def as_network(resolved: Mapping[str, Any]) -> dict[str, Any]:
+    """The circuit as a network scenario (``model = "network"``, docs/networks.md): the pump a
+    flow source into the algebraic node P1 with its leakage a laminar line to the tank T; per
+    cylinder i an orifice P1 → P2_i (algebraic), the line c1 P2_i → P3_i and, without a rod, a
+    spring-piston on P3_i (its oil's beta the node's); with a rod, a cylinder whose chamber A is
+    P3_i and whose chamber B is open to the tank, at the rod's ends a (cylinder 1) and b.
+
+    Raises :class:`ehpy.ScenarioError` for what a network does not take: per-cylinder densities
+    that differ, or ``sim.method = "implicit"``."""
+    sim, pump, valve = resolved["sim"], resolved["pump"], resolved["valve"]
+    rod = resolved.get("rod")
+    if sim["method"] not in ("euler", "rk4"):
+        raise ScenarioError("", "sim.method", sim["method"], 'a network runs "euler" or "rk4"')
+    rhos = {c.get("rho", valve["rho"]) for c in resolved["cylinder"]}
+    if len(rhos) > 1:
+        raise ScenarioError("", "cylinder[i].rho", sorted(rhos), "a network has one fluid density")
+    numbers, _, _ = core_args(resolved)
+    nodes: dict[str, Any] = {"T": {"pressure": 0.0}, "P1": {}}
+    net: dict[str, Any] = {
+        "pump": {"type": "flow-source", "ports": {"a": "T", "b": "P1"}, "q": dict(pump["flow"])},
+        "leak": {"type": "laminar", "ports": {"a": "P1", "b": "T"}, "g": pump["c2"]},
+    }
+    for i, c in enumerate(resolved["cylinder"], 1):
+        nodes[f"P2_{i}"] = {}
+        nodes[f"P3_{i}"] = {"p0": numbers[f"cylinder[{i}].p3_0"], "beta_e": c["beta"]}
+        net[f"valve_{i}"] = {"type": "orifice", "ports": {"a": "P1", "b": f"P2_{i}"},
+                             "cd": c.get("cd", valve["cd"]), "area": dict(c.get("area", valve["area"]))}
+        net[f"line_{i}"] = {"type": "laminar", "ports": {"a": f"P2_{i}", "b": f"P3_{i}"},
+                            "g": c.get("c1", valve["c1"])}
+        if rod:
+            net[f"cyl_{i}"] = {"type": "cylinder", "ports": {"A": f"P3_{i}", "B": "T", "rod": "ab"[i - 1]},
+                               "aa": c["ac"], "ab": c["ac"], "va0": c["v30"], "vb0": 1.0, "cil": 0.0, "cel": 0.0}
+        else:
+            net[f"piston_{i}"] = {"type": "spring-piston", "ports": {"p": f"P3_{i}"}, "ac": c["ac"], "k": c["k"],
+                                  "v0": c["v30"]}
+    if rod:
+        net["rod"] = {"type": "rod", "ports": {"a": "a", "b": "b"}, "m": rod["m"], "i": rod["inertia"],
+                      "l": rod["length"], "g": rod["g"]}
+    return {"model": "network", "fluid": {"rho": rhos.pop()}, "node": nodes, "network": net,
+            "sim": {k: sim[k] for k in ("t_end", "dt", "method", "save_every", "t_skip")}}
 
 
 # numeric keys of a batch (ehcore::circuit_batch); ``pump.q_scale`` is a factor on the pump flow
