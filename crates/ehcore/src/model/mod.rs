@@ -5,6 +5,7 @@
 pub mod circuit;
 pub mod cylinder;
 pub mod friction;
+pub mod node;
 pub mod stops;
 pub mod supply;
 pub mod valve;

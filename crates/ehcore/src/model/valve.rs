@@ -135,6 +135,54 @@ pub fn spool_acceleration<const L: usize>(
     wn2 * (cmd - xv) - two_zeta_wn * xvd
 }
 
+/// Flow through a turbulent orifice (kq = Cd·A·sqrt(2/ρ)) in series with a laminar resistance
+/// `r` [Pa·s/m³] under the pressure difference `d`, and its derivative dq/dd.
+///
+/// Solves |d| = r·|q| + q²/kq² in the cancellation-free form
+/// |q| = 2·kq·|d|/(r·kq + sqrt(r²·kq² + 4|d|)); dq/dd = kq²/(r·kq² + 2|q|) (= 1/r at d = 0).
+#[inline]
+pub fn branch_flow(kq: f64, r: f64, d: f64) -> (f64, f64) {
+    if kq <= 0.0 {
+        return (0.0, 0.0);
+    }
+    let a = d.abs();
+    let rk = r * kq;
+    let qa = 2.0 * kq * a / (rk + (rk * rk + 4.0 * a).sqrt());
+    let k2 = kq * kq;
+    let dq = k2 / (r * k2 + 2.0 * qa);
+    (if d < 0.0 { -qa } else { qa }, dq)
+}
+
+/// [`branch_flow`] lane by lane (each lane computes exactly what one run computes).
+#[inline(always)]
+pub fn branch_flow_lanes<const L: usize>(kq: V<L>, r: V<L>, d: V<L>) -> (V<L>, V<L>) {
+    let (mut q, mut dq) = (V::splat(0.0), V::splat(0.0));
+    for l in 0..L {
+        (q.0[l], dq.0[l]) = branch_flow(kq.0[l], r.0[l], d.0[l]);
+    }
+    (q, dq)
+}
+
+/// The orifice q = k·ssqrt(Δp), k = cd·A·sqrt(2/ρ), and dq/dΔp. With `p_lam` > 0 the flow is
+/// linear for |Δp| < p_lam, k·Δp/sqrt(p_lam) (continuous at p_lam); with p_lam = 0 the slope
+/// near Δp = 0 is the one at |Δp| = 1 Pa, so it stays finite for a Newton solve (a closed
+/// orifice, k = 0, gives 0).
+#[inline(always)]
+pub fn orifice<const L: usize>(k: V<L>, dp: V<L>, p_lam: V<L>) -> (V<L>, V<L>) {
+    let a = dp.abs();
+    let one = V::splat(1.0);
+    let lam = p_lam.max(V::splat(0.0));
+    // turbulent unless |Δp| < p_lam
+    let turb = (k * dp.ssqrt(), k * 0.5 / a.max(one).sqrt());
+    let inv = 1.0 / lam.max(V::splat(f64::MIN_POSITIVE)).sqrt();
+    let linear = (k * dp * inv, k * inv);
+    let is_lam = lam - a; // > 0 inside the laminar region
+    (
+        V::select_pos(is_lam, linear.0, turb.0),
+        V::select_pos(is_lam, linear.1, turb.1),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

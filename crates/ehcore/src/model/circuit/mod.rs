@@ -58,6 +58,8 @@
 
 use crate::common::table::{off_grid, Table};
 use crate::config::{Method, Sim};
+pub use crate::model::node;
+pub use crate::model::valve::branch_flow;
 use nalgebra::DMatrix;
 
 pub mod keys;
@@ -286,24 +288,6 @@ impl CircuitConfig {
     }
 }
 
-/// Flow through a turbulent orifice (kq = Cd·A·sqrt(2/ρ)) in series with a laminar resistance
-/// `r` [Pa·s/m³] under the pressure difference `d`, and its derivative dq/dd.
-///
-/// Solves |d| = r·|q| + q²/kq² in the cancellation-free form
-/// |q| = 2·kq·|d|/(r·kq + sqrt(r²·kq² + 4|d|)); dq/dd = kq²/(r·kq² + 2|q|) (= 1/r at d = 0).
-#[inline]
-pub fn branch_flow(kq: f64, r: f64, d: f64) -> (f64, f64) {
-    if kq <= 0.0 {
-        return (0.0, 0.0);
-    }
-    let a = d.abs();
-    let rk = r * kq;
-    let qa = 2.0 * kq * a / (rk + (rk * rk + 4.0 * a).sqrt());
-    let k2 = kq * kq;
-    let dq = k2 / (r * k2 + 2.0 * qa);
-    (if d < 0.0 { -qa } else { qa }, dq)
-}
-
 /// The one-cylinder loop in closed form: returns (p1, q).
 #[inline]
 pub fn p1_single(q_pump: f64, c2: f64, kq: f64, c1: f64, p3: f64) -> (f64, f64) {
@@ -313,61 +297,21 @@ pub fn p1_single(q_pump: f64, c2: f64, kq: f64, c1: f64, p3: f64) -> (f64, f64) 
 }
 
 /// Root of the strictly increasing g(p) = c2·p + S(p) − q_pump in [lo, hi] (g(lo) ≤ 0 ≤ g(hi)),
-/// where `flows(p)` returns (S(p), S'(p)), S' ≥ 0. Safeguarded Newton from `p0`: a step that
-/// leaves the current bracket is replaced by bisection. Stops when g = 0, when a Newton step is
-/// below 4 ulp of p (the next iterate is then taken), or when the bracket has shrunk to 4 ulp.
-/// A Newton step past an end of the initial bracket first tries that end (the root can be an
-/// end exactly, e.g. p1 = p3 = 0 with Q = 0).
-/// Returns (p, iterations).
+/// where `flows(p)` returns (S(p), S'(p)), S' ≥ 0: the safeguarded Newton of
+/// [`node::Root`] (the one every algebraic node uses). Returns (p, iterations).
 #[inline]
 pub fn solve_p1(
     q_pump: f64,
     c2: f64,
-    mut lo: f64,
-    mut hi: f64,
+    lo: f64,
+    hi: f64,
     p0: f64,
     flows: impl Fn(f64) -> (f64, f64),
 ) -> (f64, u32) {
-    const EPS: f64 = f64::EPSILON;
-    // absolute floor of the tolerance: far below any meaningful pressure, keeps a root at 0 finite
-    let floor = 1e-30 * lo.abs().max(hi.abs()).max(f64::MIN_POSITIVE);
-    let mut p = p0.clamp(lo, hi);
-    let mut it = 0u32;
-    let (mut lo_seen, mut hi_seen) = (p == lo, p == hi);
-    loop {
-        it += 1;
+    node::solve(lo, hi, p0, |p| {
         let (s, ds) = flows(p);
-        let g = c2 * p + s - q_pump;
-        if g == 0.0 || it >= 300 {
-            return (p, it);
-        }
-        if g < 0.0 {
-            lo = p;
-        } else {
-            hi = p;
-        }
-        let tol = 4.0 * EPS * p.abs() + floor;
-        let step = g / (c2 + ds);
-        let newton = p - step;
-        if step.abs() <= tol && newton >= lo && newton <= hi {
-            return (newton, it);
-        }
-        if hi - lo <= 4.0 * EPS * lo.abs().max(hi.abs()) + floor {
-            return (lo + 0.5 * (hi - lo), it);
-        }
-        p = if newton > lo && newton < hi {
-            newton
-        } else if newton <= lo && !lo_seen {
-            // the root may sit on the bracket's end (e.g. p1 = p3 = 0 with Q = 0): try it once
-            lo_seen = true;
-            lo
-        } else if newton >= hi && !hi_seen {
-            hi_seen = true;
-            hi
-        } else {
-            lo + 0.5 * (hi - lo)
-        };
-    }
+        (c2 * p + s - q_pump, c2 + ds)
+    })
 }
 
 /// What one right-hand-side evaluation produced, recorded at grid points. Per-cylinder vectors
