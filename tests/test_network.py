@@ -299,3 +299,14 @@ def test_a_study_of_a_network_runs(tmp_path):
                          progress=False)
     assert len(st.metrics) == 8 and (st.metrics["status"] == 0).all()
     assert "network" in st.summary
+
+
+def test_fit_recovers_a_network_parameter():
+    """Data from a network with a known orifice opening; the fit starts 30 % off and finds it."""
+    sc = _net(ALGEBRAIC.replace("[node.N]", "[node.N]\nvolume = 1e-6").replace("t_end = 0.001", "t_end = 0.004"))
+    truth = sc.replace(**{"network.o.area": 1.3e-6})
+    r = ehpy.simulate(truth)
+    res = ehpy.fit({"t": r.t, "p_N": r["p_N"]}, sc, ["network.o.area"])
+    assert res.estimates["network.o.area"] == pytest.approx(1.3e-6, rel=1e-6)
+    with pytest.raises(ehpy.ScenarioError, match="did you mean network.o.area"):
+        ehpy.fit({"t": r.t, "p_N": r["p_N"]}, sc, ["network.o.aera"])

@@ -87,8 +87,9 @@ class FitResult:
         plt.close(fig)
 
 
-def load_data(data: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[dict[str, np.ndarray], str]:
-    """Columns t, u, y (and x3, or pa and pb) from a CSV with a header, an npz or a mapping."""
+def load_data(data: str | os.PathLike[str] | Mapping[str, Any], every: bool = False) -> tuple[dict[str, np.ndarray], str]:
+    """Columns t, u, y (and x3, or pa and pb) from a CSV with a header, an npz or a mapping
+    (``every``: every 1-D numeric array of an npz, for a network's signal names)."""
     if isinstance(data, Mapping):
         cols = {k: np.asarray(v, dtype=float) for k, v in data.items()}
         return cols, "<data>"
@@ -100,7 +101,8 @@ def load_data(data: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[dict[st
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 cols = {k: np.asarray(z[k], dtype=float).ravel() for k in z.files
-                        if k in ("t", "u", "y", "x1", "x3", "pa", "pb")}
+                        if (k in ("t", "u", "y", "x1", "x3", "pa", "pb") if not every
+                            else z[k].ndim == 1 and z[k].dtype.kind in "iuf")}
         elif path.suffix == ".csv":
             import pandas as pd
             df = pd.read_csv(path)
@@ -184,12 +186,78 @@ def _check_keys(sc: Scenario, keys: Sequence[str]) -> dict[str, float]:
     return out
 
 
+def _check_network_keys(sc: Scenario, keys: Sequence[str]) -> dict[str, float]:
+    allowed = sc.model_impl.batch_keys(sc.resolved)
+    if not keys:
+        raise ScenarioError("--keys", "keys", "", "give at least one key, e.g. network.NAME.PARAM")
+    if len(set(keys)) != len(keys):
+        raise ScenarioError("--keys", "keys", ",".join(keys), "a key is repeated")
+    out = {}
+    for k in keys:
+        if k not in allowed:
+            from ..schema import did_you_mean
+            raise ScenarioError("--keys", k, "unknown", "not a numeric key of this network"
+                                + (did_you_mean(k, allowed) or ";") + " keys: " + ", ".join(allowed))
+        v = sc.model_impl.nominal(sc.resolved, k)
+        if v == 0 or not math.isfinite(v):
+            raise ScenarioError(sc.source, k, v, "the starting value must be finite and non-zero (the fit is "
+                                "relative to it): set one with --set")
+        out[k] = v
+    return out
+
+
+def _network_replay(sc: Scenario, cols: dict[str, np.ndarray], src: str,
+                    n_keys: int) -> tuple[np.ndarray, dict[str, np.ndarray], Scenario]:
+    """A network's data: t, the logged commands (``u`` for the one valve, or ``u_<valve>``
+    each) and any of the network's signals (``x_rod``, ``p_A``, …) as channels. The replay
+    scenario gives each logged command to its valve as a table, saved at the samples."""
+    from ..components import COMPONENTS
+    res = sc.resolved
+    valves = [c for c, d in res["network"].items() if "command" in COMPONENTS[d["type"]].params]
+    if "u" in cols and len(valves) != 1:
+        raise ScenarioError(src, "u", "column", f"the network has {len(valves)} valves ({', '.join(valves)}): "
+                            "name each command column u_<valve>")
+    commands = {valves[0]: cols["u"]} if "u" in cols else {}
+    commands.update({v: cols[f"u_{v}"] for v in valves if f"u_{v}" in cols})
+    names = set(sc.model_impl.signal_names(res)) - {f"u_{v}" for v in valves}
+    channels = {k: v for k, v in cols.items() if k in names}
+    if "t" not in cols or not channels:
+        raise ScenarioError(src, "", "", "the data need t and at least one signal of the network ("
+                            + ", ".join(sorted(names)) + f"); of these it has {', '.join(cols) or 'none'}")
+    t = cols["t"]
+    n = len(t)
+    for k, v in [("t", t), *((f"u_{c}", u) for c, u in commands.items()), *channels.items()]:
+        if len(v) != n:
+            raise ScenarioError(src, k, f"{len(v)} samples", f"must have as many samples as t ({n})")
+        bad = ~np.isfinite(v)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ScenarioError(src, f"{k}[{i}]", float(v[i]), "NaN or infinite value: every sample must be finite")
+    need = max(MIN_SAMPLES, PER_PARAMETER * n_keys)
+    if n < need:
+        raise ScenarioError(src, "t", f"{n} samples", f"too few samples: at least {need} needed for {n_keys} parameter(s)")
+    h = (t[-1] - t[0]) / (n - 1)
+    dt = np.diff(t)
+    if h <= 0 or np.max(np.abs(dt - h)) > 1e-6 * h:
+        i = int(np.argmax(np.abs(dt - h)))
+        raise ScenarioError(src, "t", f"step {dt[i]:.6g} at sample {i}",
+                            f"the time base must be uniform (step {h:.6g} s everywhere, to 1e-6 of it)")
+    sub = max(1, math.ceil(h / res["sim"]["dt"] - 1e-9))
+    tt = (np.arange(n) * h).tolist()
+    changes: dict[str, Any] = {"sim.dt": h / sub, "sim.save_every": sub, "sim.t_end": (n - 1) * h, "sim.t_skip": 0.0}
+    changes.update({f"network.{c}.command": {"t": tt, "u": [float(x) for x in u]} for c, u in commands.items()})
+    return t, channels, sc.replace(**changes)
+
+
 def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | str | os.PathLike[str],
         keys: Sequence[str], *, threads: int | None = None, max_nfev: int = 100) -> FitResult:
     """Estimate plant parameters from logged data.
 
     The data are t, u, y (and x3, or pa and pb); the logged u is replayed open loop and the
-    parameters found by least squares.
+    parameters found by least squares. For a network (``model = "network"``) the data are t,
+    the logged commands (``u`` for its one valve, or ``u_<valve>`` each, else the scenario's
+    commands) and any of its signals as channels (``x_rod``, ``p_A``, …); the keys are its
+    numeric keys (``network.NAME.PARAM``, ``node.NAME.PARAM``, ``fluid.*``).
 
     The scenario's controller becomes ``kind = "none"`` with the logged u as its table, the run
     starts at the first sample from the scenario's ``plant.x0`` (set it to the rig's initial
@@ -245,13 +313,19 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     from ..simulate import simulate_batch
     from .linear import _as_scenario
     sc = _as_scenario(scenario)
-    if sc.model != "servo":
-        raise ScenarioError(sc.source, "model", sc.model, "fitting replays the servo plant: model = \"servo\"")
-    cols, src = load_data(data)
-    p0 = _check_keys(sc, list(keys))
-    t, u, channels = _check_data(cols, src, len(p0), sc.get("plant.cylinder") == "two-chamber")
-    # the start is the scenario's x0: a noisy first sample would bias the whole fit
-    run = replay_scenario(sc, t, u)
+    if sc.model == "network":
+        cols, src = load_data(data, every=True)
+        p0 = _check_network_keys(sc, list(keys))
+        t, channels, run = _network_replay(sc, cols, src, len(p0))
+    elif sc.model != "servo":
+        raise ScenarioError(sc.source, "model", sc.model, "fitting replays a servo plant (model = \"servo\") "
+                            "or a network (model = \"network\")")
+    else:
+        cols, src = load_data(data)
+        p0 = _check_keys(sc, list(keys))
+        t, u, channels = _check_data(cols, src, len(p0), sc.get("plant.cylinder") == "two-chamber")
+        # the start is the scenario's x0: a noisy first sample would bias the whole fit
+        run = replay_scenario(sc, t, u)
     names = list(p0)
     base = np.array([p0[k] for k in names])
     scale = {k: float(np.std(v)) or 1.0 for k, v in channels.items()}
