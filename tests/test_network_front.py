@@ -247,3 +247,20 @@ def test_pressure_range_default_without_pressures():
     text = BASE.replace("pressure = 1e7", "pressure = 0.0")
     sc = _sc(text)
     assert sc.get("sim.p_max") == math.inf and sc.get("sim.p_min") == -math.inf
+
+
+def test_run_figure_and_files_of_a_network_result(tmp_path):
+    """A network Result (here built from the SciPy reference's arrays) draws and saves as any other."""
+    from ehpy.models.network import NETWORK
+    from reference_network import Reference
+    sc = _sc(BASE.replace("t_end = 0.01", "t_end = 0.002"))
+    t, sig = Reference(sc.resolved).run()
+    names = NETWORK.signal_names(sc.resolved)
+    r = ehpy.Result(t, {k: sig[k] for k in names}, {"status": 0.0}, 0, sc.to_toml(), "network", NETWORK.statuses)
+    NETWORK.plot(r, tmp_path / "run.png", title="run")
+    assert (tmp_path / "run.png").stat().st_size > 10_000
+    r.save(tmp_path / "run.csv")
+    head = (tmp_path / "run.csv").read_text().splitlines()[0].split(",")
+    assert head == ["t", *names]
+    ds = r.to_xarray()
+    assert ds["p_A"].attrs["units"] == "Pa" and ds["q_V_A"].attrs["long_name"] == "flow of V at port A"
