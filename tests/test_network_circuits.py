@@ -32,7 +32,7 @@ def _close(got: np.ndarray, want: np.ndarray, tol: float, name: str) -> None:
     assert err <= tol, f"{name}: {err:.3g} of scale {scale:.3g}"
 
 
-@pytest.mark.parametrize("name, t_end, tol", [("hydcyl", 0.06, 1e-9), ("hydrod", 0.01, 1e-8)])
+@pytest.mark.parametrize("name, t_end, tol", [("hydcyl", 0.06, 1e-9), ("hydcyl4", 0.01, 3e-9), ("hydrod", 0.01, 1e-8)])
 def test_translation_runs_like_the_circuit(name, t_end, tol):
     """The reference integrates the translated network; the circuit core its own model."""
     sc = Scenario.builtin(name).replace(**{"sim.t_end": t_end})
