@@ -82,10 +82,10 @@ def test_algebraic_node_has_no_compliance():
 @pytest.mark.parametrize("edit, want", [
     (('type = "orifice"', 'type = "orifise"'), ('network.feed.type = \'orifise\': unknown component type; did you '
                                                 'mean orifice?')),
-    (("area = 1e-6", "aera = 1e-6"), "network.feed.aera = 1e-06: not a parameter of a orifice; did you mean area?"),
+    (("area = 1e-6", "aera = 1e-6"), "network.feed.aera = 1e-06: not a parameter of an orifice; did you mean area?"),
     (('ports = { a = "S", b = "P" }', 'ports = { a = "S", bb = "P" }'),
-     "network.feed.ports.bb = 'P': not a port of a orifice; did you mean b?"),
-    (('ports = { a = "S", b = "P" }', 'ports = { a = "S" }'), "port b left unjoined; a orifice joins a, b"),
+     "network.feed.ports.bb = 'P': not a port of an orifice; did you mean b?"),
+    (('ports = { a = "S", b = "P" }', 'ports = { a = "S" }'), "port b left unjoined; an orifice joins a, b"),
     (('ports = { a = "S", b = "P" }', 'ports = { a = "S", b = "PP" }'),
      "network.feed.ports.b = 'PP': no such node; did you mean P?"),
     (("area = 1e-6", "area = -1e-6"), "network.feed.area = -1e-06: must be a number >= 0"),
@@ -148,7 +148,7 @@ def test_keys_set_and_replace():
     assert all(n["beta_e"] == 1e9 for n in compile_plan(s3.resolved)["nodes"])
     for key, want in (("network.feeed.cd", "no such component; did you mean feed?"),
                       ("node.PP.volume", "no such node; did you mean P?"),
-                      ("network.feed.cdd", "not a parameter of a orifice; did you mean cd?"),
+                      ("network.feed.cdd", "not a parameter of an orifice; did you mean cd?"),
                       ("fluid.rhoo", "did you mean fluid.rho?")):
         with pytest.raises(ScenarioError, match=want.replace("?", r"\?")):
             sc.replace(**{key: 1.0})

@@ -119,7 +119,7 @@ def _component(source: str, name: str, d: dict[str, Any]) -> tuple[Component, di
     comp = COMPONENTS[typ]
     for k, v in d.items():
         if k not in ("type", "ports") and k not in comp.params:
-            raise ScenarioError(source, f"{key}.{k}", v, f"not a parameter of a {typ}"
+            raise ScenarioError(source, f"{key}.{k}", v, f"not a parameter of {_a(typ)}"
                                 + (_suggest(k, comp.params) or ";") + " parameters: " + ", ".join(comp.params))
     ports = d.get("ports")
     if not isinstance(ports, dict):
@@ -127,13 +127,13 @@ def _component(source: str, name: str, d: dict[str, Any]) -> tuple[Component, di
             f'{p} = "NODE"' for p in comp.ports) + " }")
     for p, node in ports.items():
         if p not in comp.ports:
-            raise ScenarioError(source, f"{key}.ports.{p}", node, f"not a port of a {typ}"
+            raise ScenarioError(source, f"{key}.ports.{p}", node, f"not a port of {_a(typ)}"
                                 + (_suggest(p, comp.ports) or ";") + " ports: " + ", ".join(comp.ports))
         if not isinstance(node, str) or not NAME.fullmatch(node):
             raise ScenarioError(source, f"{key}.ports.{p}", node, "must be the name of a node")
     for p in comp.ports:
         if p not in ports:
-            raise ScenarioError(source, f"{key}.ports", ports, f"port {p} left unjoined; a {typ} joins "
+            raise ScenarioError(source, f"{key}.ports", ports, f"port {p} left unjoined; {_a(typ)} joins "
                                 + ", ".join(comp.ports))
     out: dict[str, Any] = {"type": typ, "ports": {p: ports[p] for p in comp.ports}}
     for k, par in comp.params.items():
@@ -143,6 +143,10 @@ def _component(source: str, name: str, d: dict[str, Any]) -> tuple[Component, di
         if bad is not None:
             raise ScenarioError(source, f"{key}.{bad[0]}", out[bad[0]], bad[1])
     return comp, out
+
+
+def _a(typ: str) -> str:
+    return ("an " if typ[0] in "aeiou" else "a ") + typ
 
 
 def _suggest(word: str, known: Any) -> str:
@@ -204,15 +208,15 @@ def resolve(data: Mapping[str, Any], source: str) -> dict[str, Any]:
             if port.kind == HYDRAULIC:
                 if node not in hyd:
                     if node in mech:
-                        raise ScenarioError(source, where, node, f"is a mechanical node; port {p} of a "
-                                            f"{resolved['type']} joins a hydraulic node ([node.NAME])")
+                        raise ScenarioError(source, where, node, f"is a mechanical node; port {p} of "
+                                            f"{_a(resolved['type'])} joins a hydraulic node ([node.NAME])")
                     raise ScenarioError(source, where, node, "no such node" + (_suggest(node, hyd) or ";")
                                         + " nodes: " + (", ".join(hyd) or "none (add [node.NAME] tables)"))
                 joins[node] += 1
             else:
                 if node in hyd:
-                    raise ScenarioError(source, where, node, f"is a hydraulic node; port {p} of a "
-                                        f"{resolved['type']} joins a mechanical ({port.kind}) node")
+                    raise ScenarioError(source, where, node, f"is a hydraulic node; port {p} of "
+                                        f"{_a(resolved['type'])} joins a mechanical ({port.kind}) node")
                 if mech.setdefault(node, port.kind) != port.kind:
                     raise ScenarioError(source, where, node, f"joins a {mech[node]} node; port {p} is {port.kind}")
                 carriers.setdefault(node, [])
