@@ -163,7 +163,7 @@ def _signal_values(v: Any) -> list[float]:
         s = v["sine"]
         return [s["offset"] - abs(s["amplitude"]), s["offset"] + abs(s["amplitude"])]
     if isinstance(v, dict):
-        return [float(x) for k, x in v.items() if k != "t" for x in x]
+        return [float(y) for k, col in v.items() if k != "t" for y in col]
     return [float(v)]
 
 
