@@ -310,3 +310,23 @@ def test_fit_recovers_a_network_parameter():
     assert res.estimates["network.o.area"] == pytest.approx(1.3e-6, rel=1e-6)
     with pytest.raises(ehpy.ScenarioError, match="did you mean network.o.area"):
         ehpy.fit({"t": r.t, "p_N": r["p_N"]}, sc, ["network.o.aera"])
+
+
+def test_sensitivity_of_a_network_study(tmp_path):
+    """Sobol indices of the algebraic node's pressure over the orifice opening, the line's
+    conductance and fluid.p_ref, which no law of this network reads (its index is 0)."""
+    import pandas as pd
+    from ehpy.study.sensitivity import sensitivity as run
+    f = tmp_path / "n.toml"
+    f.write_text('model = "network"\n' + ALGEBRAIC)
+    d = {"scenario": str(f), "n": 4, "seed": 2,
+         "vary": {"network.o.area": {"dist": "uniform", "rel": 0.3}, "network.line.g": {"dist": "uniform", "rel": 0.3},
+                  "fluid.p_ref": {"dist": "uniform", "low": 0.0, "high": 1e5}},
+         "sensitivity": {"metrics": ["final_p_N"], "second_order": False},
+         "output": {"envelope": 0, "plots": False}}
+    res = run(d, tmp_path / "out")
+    assert len(res.metrics) == 4 * (3 + 2) and (res.metrics["status"] == 0).all()
+    table = pd.read_parquet(res.out.dir / "sensitivity.parquet").set_index("key")
+    # p_ref enters no law of this network: its total index is 0
+    assert table.loc["fluid.p_ref", "ST"] == pytest.approx(0.0, abs=1e-12)
+    assert set(table.index) == {"network.o.area", "network.line.g", "fluid.p_ref"}
