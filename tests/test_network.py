@@ -316,7 +316,7 @@ def test_sensitivity_of_a_network_study(tmp_path):
     """Sobol indices of the algebraic node's pressure over the orifice opening, the line's
     conductance and fluid.p_ref, which no law of this network reads (its index is 0)."""
     import pandas as pd
-    from ehpy.study.sensitivity import sensitivity as run
+    from study_helpers import run
     f = tmp_path / "n.toml"
     f.write_text('model = "network"\n' + ALGEBRAIC)
     d = {"scenario": str(f), "n": 4, "seed": 2,
@@ -324,7 +324,7 @@ def test_sensitivity_of_a_network_study(tmp_path):
                   "fluid.p_ref": {"dist": "uniform", "low": 0.0, "high": 1e5}},
          "sensitivity": {"metrics": ["final_p_N"], "second_order": False},
          "output": {"envelope": 0, "plots": False}}
-    res = run(d, tmp_path / "out")
+    res = run(d, tmp_path)
     assert len(res.metrics) == 4 * (3 + 2) and (res.metrics["status"] == 0).all()
     table = pd.read_parquet(res.out.dir / "sensitivity.parquet").set_index("key")
     # p_ref enters no law of this network: its total index is 0
