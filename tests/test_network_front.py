@@ -116,6 +116,24 @@ def test_one_line_errors(edit, want):
     assert msg.startswith("net.toml: ") and want in msg, msg
 
 
+def test_an_algebraic_node_fed_by_sources_only_is_refused():
+    text = """model = "network"
+[node.T]
+pressure = 0.0
+[node.N]
+[network.pump]
+type = "pump"
+ports = { in = "T", out = "N" }
+[network.src]
+type = "flow-source"
+ports = { a = "N", b = "T" }
+"""
+    msg = _err(text)
+    assert "node.N = {'volume': 0.0, 'p0': 0.0}: no volume, and only flow sources join it" in msg
+    # a pump with leakage determines it
+    _sc(text.replace('ports = { in = "T", out = "N" }', 'ports = { in = "T", out = "N" }\nc_leak = 1e-11'))
+
+
 def test_two_bodies_on_one_node_are_refused():
     msg = _err(BASE + '[network.extra]\ntype = "mass"\nports = { body = "rod" }\n')
     assert "mechanical node rod already has its body (load)" in msg

@@ -61,6 +61,9 @@ class Component:
     check: Callable[[Mapping[str, Any]], tuple[str, str] | None] | None = None
     # parameters checked together with others (a batch checks these row by row)
     cross: tuple[str, ...] = field(default=())
+    # (values) -> whether its flow is the same at any port pressure (a source): such a
+    # component cannot determine an algebraic node's pressure
+    source: Callable[[Mapping[str, Any]], bool] | None = None
 
 
 def P(unit: str, meaning: str, default: float, signal: bool = False, **bounds: Any) -> Param:
@@ -99,14 +102,14 @@ COMPONENTS: dict[str, Component] = {
         "an imposed flow q(t) from a to b (a fixed-displacement pump at a given flow)",
         {"a": Port(), "b": Port()},
         {"q": P("m³/s", "flow from a to b", 0.0, signal=True)},
-        ("q_{name}",)),
+        ("q_{name}",), source=lambda v: True),
     "pump": Component(
         "a pump: q = d·speed − c_leak·(p_out − p_in), from in to out",
         {"in": Port(), "out": Port()},
         {"d": P("m³/rad", "displacement", 1.6e-6, ge=0),
          "speed": P("rad/s", "shaft speed", 157.0796, signal=True),
          "c_leak": P("m³/(s·Pa)", "leakage coefficient (out to in)", 0.0, ge=0)},
-        ("q_{name}",)),
+        ("q_{name}",), source=lambda v: v["c_leak"] == 0),
     "orifice": Component(
         "a sharp-edged orifice: q = cd·area·sqrt(2/ρ)·ssqrt(pa − pb), linear below p_lam",
         {"a": Port(), "b": Port()},

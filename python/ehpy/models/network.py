@@ -233,6 +233,7 @@ def resolve(data: Mapping[str, Any], source: str) -> dict[str, Any]:
         if len(who) > 1:
             raise ScenarioError(source, f"network.{who[1]}.ports", m, f"mechanical node {m} already has its body "
                                 f"({who[0]}); one mass or rod end per mechanical node")
+    _check_determined(out, source)
     _check_sim(out, source, "p_min" in raw_sim if isinstance(raw_sim, dict) else False,
                "p_max" in raw_sim if isinstance(raw_sim, dict) else False)
     for n, c in joins.items():
@@ -240,6 +241,34 @@ def resolve(data: Mapping[str, Any], source: str) -> dict[str, Any]:
             warnings.warn(f"{source}: node {n} is joined by {'only one connection' if c else 'no component'}; "
                           "check the ports that should join it", NetworkWarning, stacklevel=4)
     return out
+
+
+def _check_determined(r: Mapping[str, Any], source: str) -> None:
+    """An algebraic node's pressure is fixed by the flows only when a component whose flow
+    depends on pressure joins it, through algebraic nodes, to a node with a volume or a fixed
+    pressure; else (only flow sources) it has no unique solution."""
+    kinds = node_kinds(r)
+    near: dict[str, set[str]] = {n: set() for n in r["node"]}
+    for d in r["network"].values():
+        comp = COMPONENTS[d["type"]]
+        if comp.source is not None and comp.source(d):
+            continue
+        hyd = [n for p, n in d["ports"].items() if comp.ports[p].kind == HYDRAULIC]
+        for a in hyd:
+            near[a].update(x for x in hyd if x != a)
+    for n, k in kinds.items():
+        if k != "algebraic":
+            continue
+        seen, todo = {n}, [n]
+        while todo:
+            m = todo.pop()
+            if kinds[m] != "algebraic":
+                break
+            todo += [x for x in near[m] if x not in seen]
+            seen.update(near[m])
+        else:
+            raise ScenarioError(source, f"node.{n}", r["node"][n], "no volume, and only flow sources join it to "
+                                "nodes with a pressure: its pressure has no unique solution; give it a volume")
 
 
 def _check_sim(r: dict[str, Any], source: str, has_min: bool, has_max: bool) -> None:
