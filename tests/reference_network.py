@@ -17,7 +17,8 @@ integrates it with ``solve_ivp`` (Radau, tight tolerances), restarted at every t
 * Spring-piston: volume v0 + ac·x, x = ac·p/k, compliance ac²/k.
 * Mass: m·v' = ΣF + f(t) − b·v − k·x − (fc + (fs − fc)·exp(−(v/vs)²))·tanh(v/v_eps).
 * Load-pressure actuator (the paper's lumped plant): x3' = 4βe/Vt·(−ap·v − ctl·x3 + QL),
-  QL = cd·w·xv·ssqrt((pP − sgn(xv)·x3)/ρ), force ap·x3 on the rod.
+  QL = cd·w·xv·ssqrt((pP − sgn(xv)·x3)/ρ), force ap·x3 on the rod; the supply flow
+  Qs = cd·w·|xv|·sqrt(max(pP − sgn(xv)·x3, 0)/ρ) from P into T.
 """
 
 from __future__ import annotations
@@ -236,13 +237,19 @@ class Reference:
                 x = d["ac"] * p[n] / d["k"]
                 vol[n] += d["v0"] + d["ac"] * x
                 comp[n] += d["ac"] ** 2 / d["k"]
+                sigs[f"x_{c}"] = x
             elif t_ == "load-pressure-actuator":
                 u, xv = self.spool(t, y, c, piece)
                 x3 = self._s(y, c, "x3")
                 ps = p[pt["P"]]
-                ql = d["cd"] * d["w"] * xv * ssqrt((ps - math.copysign(1.0, xv) * x3) / rho)
+                head = ps - math.copysign(1.0, xv) * x3
+                ql = d["cd"] * d["w"] * xv * ssqrt(head / rho)
+                # the supply flow, drawn from P into T
+                qs = d["cd"] * d["w"] * abs(xv) * math.sqrt(max(head, 0.0) / rho)
+                q[pt["P"]] -= qs
+                q[pt["T"]] += qs
                 force[pt["rod"]] += d["ap"] * x3
-                sigs.update({f"xv_{c}": xv, f"u_{c}": u, f"ql_{c}": ql})
+                sigs.update({f"q_{c}": qs, f"x3_{c}": x3, f"xv_{c}": xv, f"u_{c}": u, f"ql_{c}": ql})
         return {"q": q, "dv": dv, "vol": vol, "comp": comp, "force": force, "sigs": sigs, "mech": mech}
 
     def pressures(self, t: float, y: np.ndarray, piece: Any) -> dict[str, float]:
@@ -345,6 +352,10 @@ class Reference:
         out = {f"p_{n}": v for n, v in p.items()}
         for m, (x, v) in f["mech"].items():
             out[f"x_{m}"], out[f"v_{m}"] = x, v
+        for c, d in self.comps.items():
+            if d["type"] == "rod":
+                out.update({f"z_{c}": self._s(y, c, "z"), f"z_dot_{c}": self._s(y, c, "zd"),
+                            f"theta_{c}": self._s(y, c, "th"), f"theta_dot_{c}": self._s(y, c, "thd")})
         out.update(f["sigs"])
         return out
 

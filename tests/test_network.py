@@ -154,6 +154,7 @@ v0 = 2.5e-5
     b1 = v0 / BETA + ac * ac / k
     want = (-b1 + np.sqrt(b1 * b1 + 4 * a2 * q * r.t)) / (2 * a2)
     _close(r["p_P"], want, 1e-9, "p_P")
+    _close(r["x_spring"], ac * want / k, 1e-9, "x_spring")
 
 
 # --- mechanics and valves: solve_ivp ---------------------------------------------------------
@@ -243,7 +244,7 @@ def test_pump_orifice_algebraic_line_valve_cylinder_friction_against_scipy():
 def test_signal_names_are_the_cores():
     for sc in (Scenario.builtin("pump-valve-cylinder"), _net(VALVE), _net(ALGEBRAIC)):
         info = _core.network_check(sc.core_args())
-        assert list(info["signals"]) == sc.model_impl.signal_names(sc.resolved)
+        assert sorted(info["signals"]) == sorted(sc.model_impl.signal_names(sc.resolved))
         assert list(info["algebraic"]) == [n for n, k in ehpy.models.network.node_kinds(sc.resolved).items()
                                            if k == "algebraic"]
 

@@ -4,6 +4,8 @@ the circuit core (the pinned golden runs), to 1e-9 of scale."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import ehpy
 import numpy as np
 import pytest
@@ -22,8 +24,11 @@ def _pairs(r: ehpy.Result) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def _rod(signals: dict, length: float) -> list[tuple[str, np.ndarray]]:
-    return [("z", 0.5 * (signals["x_a"] + signals["x_b"])), ("theta", (signals["x_b"] - signals["x_a"]) / length)]
+def _rod(signals: Any, length: float) -> list[tuple[str, np.ndarray]]:
+    # the ends' positions give the centre and the tilt; the rod records them too
+    return [("z", 0.5 * (signals["x_a"] + signals["x_b"])), ("theta", (signals["x_b"] - signals["x_a"]) / length),
+            ("z", signals["z_rod"]), ("theta", signals["theta_rod"]), ("z_dot", signals["z_dot_rod"]),
+            ("theta_dot", signals["theta_dot_rod"])]
 
 
 def _close(got: np.ndarray, want: np.ndarray, tol: float, name: str) -> None:

@@ -127,7 +127,7 @@ COMPONENTS: dict[str, Component] = {
         {"P": Port(), "T": Port(), "A": Port(), "B": Port()},
         {"kv": _KV, "cd": _CD, "w": _W,
          "lap": P("m", "spool lap: > 0 overlap, < 0 underlap, 0 critical centre", 0.0),
-         "g_leak": P("m³/(s·Pa)", "leakage conductance of each edge", 0.0, ge=0),
+         "g_leak": P("m³/(s·Pa)", "laminar leakage from P to T", 0.0, ge=0),
          "tau": P("s", "first-order spool time constant; 0: none", 0.0, ge=0),
          "wn": P("rad/s", "second-order spool natural frequency; 0: none (excludes tau)", 0.0, ge=0),
          "zeta": P("-", "second-order spool damping ratio", 0.7, gt=0),
@@ -160,13 +160,14 @@ COMPONENTS: dict[str, Component] = {
          "kv": _KV, "cd": _CD, "w": _W, "u_max": _U_MAX,
          "valve_tau": P("s", "spool time constant; 0: the spool follows u at once", 0.0, ge=0),
          "command": _COMMAND},
-        ("xv_{name}", "u_{name}")),
+        ("q_{name}", "x3_{name}", "xv_{name}", "u_{name}")),
     "spring-piston": Component(
         "a massless spring-loaded piston: volume v0 + ac·x and compliance ac²/k, x = ac·p/k",
         {"p": Port(compliant=True)},
         {"ac": P("m²", "piston area", 1e-3, gt=0),
          "k": P("N/m", "spring stiffness", 5e4, gt=0),
-         "v0": P("m³", "volume at x = 0", 2.5e-5, gt=0)}),
+         "v0": P("m³", "volume at x = 0", 2.5e-5, gt=0)},
+        ("x_{name}",)),
     "mass": Component(
         "a body on a translational node: m·v' = ΣF + force − b·v − k·x − Fs(v) (Stribeck friction)",
         {"body": Port(TRANSLATION, carries=True)},
@@ -186,5 +187,6 @@ COMPONENTS: dict[str, Component] = {
         {"m": P("kg", "rod mass", 2500.0, gt=0),
          "i": P("kg·m²", "moment of inertia about the centre", 100.0, gt=0),
          "l": P("m", "distance between the ends", 1.5, gt=0),
-         "g": P("m/s²", "gravity", 9.81)}),
+         "g": P("m/s²", "gravity", 9.81)},
+        ("z_{name}", "z_dot_{name}", "theta_{name}", "theta_dot_{name}")),
 }

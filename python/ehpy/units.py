@@ -293,8 +293,11 @@ METRICS: dict[str, tuple[str, str]] = {
 }
 _PER_CYLINDER = re.compile(r"(.+)_([0-9]+)$")
 # a network's signals and metrics: prefix, then the node or component name
-_NETWORK_SIGNAL = re.compile(r"(max_abs_|max_|min_|final_)?(p|x|v|theta|omega|q|xv|u)_([A-Za-z]\w*)$")
+_NETWORK_SIGNAL = re.compile(r"(max_abs_|max_|min_|final_)?(p|x3|xv|x|v|theta_dot|theta|omega|q|u|z_dot|z)_"
+                             r"([A-Za-z]\w*)$")
 _NETWORK_QUANTITY = {"p": ("Pa", "pressure at node {}"), "x": ("m", "position of {}"),
+                     "x3": ("Pa", "load pressure of {}"), "z": ("m", "centre position of {}"),
+                     "z_dot": ("m/s", "centre velocity of {}"), "theta_dot": ("rad/s", "tilt rate of {}"),
                      "v": ("m/s", "velocity of {}"), "theta": ("rad", "angle of {}"),
                      "omega": ("rad/s", "angular velocity of {}"), "q": ("m³/s", "flow of {}"),
                      "xv": ("m", "spool position of {}"), "u": ("V", "command of {}")}

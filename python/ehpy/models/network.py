@@ -24,8 +24,9 @@ components with node indices, numbers and signals) and hands that to the core
 (``network_check``, ``network_run``, ``network_batch``).
 
 Signals: ``p_<node>`` (every hydraulic node), ``x_<m>``, ``v_<m>`` (every translational mechanical
-node), ``q_<component>`` (two-port flows, positive from the first port to the second),
-``q_<valve>_A``, ``q_<valve>_B``, ``xv_<valve>``, ``u_<valve>``. Metrics (over t ≥ t_skip, on the
+node), then each component's own (:data:`ehpy.components.COMPONENTS`): ``q_<component>`` (two-port
+flows, positive from the first port to the second), ``q_<valve>_A``, ``q_<valve>_B``, ``xv_<valve>``,
+``u_<valve>``, a spring-piston's ``x_``, an actuator's ``x3_``, a rod's ``z_``, ``theta_``, …. Metrics (over t ≥ t_skip, on the
 saved samples): ``status``, ``t_stop``, ``max_p_<node>``, ``min_p_<node>``, ``final_p_<node>``,
 ``max_x_<m>``, ``min_x_<m>``, ``final_x_<m>``, ``max_abs_v_<m>``.
 """
@@ -234,6 +235,7 @@ def resolve(data: Mapping[str, Any], source: str) -> dict[str, Any]:
             raise ScenarioError(source, f"network.{who[1]}.ports", m, f"mechanical node {m} already has its body "
                                 f"({who[0]}); one mass or rod end per mechanical node")
     _check_determined(out, source)
+    _check_names(out, source)
     _check_sim(out, source, "p_min" in raw_sim if isinstance(raw_sim, dict) else False,
                "p_max" in raw_sim if isinstance(raw_sim, dict) else False)
     for n, c in joins.items():
@@ -241,6 +243,16 @@ def resolve(data: Mapping[str, Any], source: str) -> dict[str, Any]:
             warnings.warn(f"{source}: node {n} is joined by {'only one connection' if c else 'no component'}; "
                           "check the ports that should join it", NetworkWarning, stacklevel=4)
     return out
+
+
+def _check_names(r: Mapping[str, Any], source: str) -> None:
+    """Every signal has its own name (a spring-piston "rod" would record x_rod beside the
+    mechanical node rod's)."""
+    seen: set[str] = set()
+    for s in signal_names(r):
+        if s in seen:
+            raise ScenarioError(source, "network", s, f"two signals would be named {s}; rename a component or node")
+        seen.add(s)
 
 
 def _check_determined(r: Mapping[str, Any], source: str) -> None:
