@@ -20,6 +20,7 @@ pub mod control;
 pub mod lanes;
 pub mod metrics;
 pub mod model;
+pub mod network;
 pub mod solve;
 pub mod status;
 

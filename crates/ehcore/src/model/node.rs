@@ -109,7 +109,12 @@ enum Phase {
     /// the warm start's value is awaited
     Start,
     /// a trial on side `up` (true: above the known end) is awaited
-    Expand { up: bool, known: f64, width: f64, n: u32 },
+    Expand {
+        up: bool,
+        known: f64,
+        width: f64,
+        n: u32,
+    },
     Refine(Root),
 }
 
@@ -172,7 +177,12 @@ impl Bracketed {
                 };
                 self.p = if up { p + width } else { p - width };
             }
-            Phase::Expand { up, known, width, n } => {
+            Phase::Expand {
+                up,
+                known,
+                width,
+                n,
+            } => {
                 let p = self.p;
                 let closed = if *up { g >= 0.0 } else { g <= 0.0 };
                 if closed {

@@ -63,3 +63,28 @@ pub fn rk4_update<const L: usize, const N: usize>(
         };
     }
 }
+
+/// A stage's state tmp = x + c·k over a state of any size (the networks').
+#[inline(always)]
+pub fn stage_slice<const L: usize>(tmp: &mut [V<L>], x: &[V<L>], c: f64, k: &[V<L>]) {
+    for j in 0..x.len() {
+        tmp[j] = x[j] + c * k[j];
+    }
+}
+
+/// Euler x ← x + h·k over a state of any size.
+#[inline(always)]
+pub fn euler_slice<const L: usize>(x: &mut [V<L>], h: f64, k: &[V<L>]) {
+    for j in 0..x.len() {
+        x[j] = x[j] + h * k[j];
+    }
+}
+
+/// Classic RK4's update x ← x + h/6·(k1 + 2k2 + 2k3 + k4) over a state of any size.
+#[inline(always)]
+pub fn rk4_slice<const L: usize>(x: &mut [V<L>], h: f64, k: [&[V<L>]; 4]) {
+    let [k1, k2, k3, k4] = k;
+    for j in 0..x.len() {
+        x[j] = x[j] + (h / 6.0) * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+    }
+}

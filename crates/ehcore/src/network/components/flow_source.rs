@@ -1,0 +1,40 @@
+//! `flow-source` (a, b): a flow q(t) from a to b, whatever the pressures.
+
+use super::{Def, Info, Inst, Sig};
+use crate::lanes::V;
+use crate::network::{Comp, Component, Cx, Edges};
+
+pub const DEF: Def = Def {
+    name: "flow-source",
+    hports: &["a", "b"],
+    mports: &[],
+    num: &[],
+    sig: &["q"],
+    make,
+};
+
+struct FlowSource {
+    a: usize,
+    b: usize,
+    q: Sig,
+}
+
+fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+    let (a, b) = (i.h[0], i.h[1]);
+    let info = Info {
+        flow_nodes: vec![a, b],
+        signals: vec![i.signal_name("q")],
+        ..Info::default()
+    };
+    Ok((Box::new(FlowSource { a, b, q: i.sig(0) }), info))
+}
+
+impl<const L: usize> Component<L> for FlowSource {
+    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+        let z = V::splat(0.0);
+        e.edge(self.a, self.b, self.q.at(cx), z, z);
+    }
+    fn record(&self, cx: &Cx<L>, out: &mut [V<L>]) {
+        out[0] = self.q.at(cx);
+    }
+}

@@ -1,0 +1,149 @@
+//! The components, one file each, and the one table that lists them ([`REGISTRY`]).
+//!
+//! A component is built once per network from its [`Inst`] (ports resolved, where its
+//! parameters sit in the flat parameter row, its states allocated) and evaluated over lanes
+//! through [`Component`]; its laws are the ones in `model/`.
+
+use super::plan::Signal;
+use super::{Comp, GROUND};
+
+mod branch;
+mod cylinder;
+mod flow_source;
+mod laminar;
+mod lpa;
+mod mass;
+mod orifice;
+mod pump;
+mod rod;
+mod servo_valve;
+mod spring_piston;
+
+pub(crate) use branch::Branch;
+
+/// Every component type: the front's `type` names, their ports and parameters.
+pub const REGISTRY: &[Def] = &[
+    flow_source::DEF,
+    pump::DEF,
+    orifice::DEF,
+    laminar::DEF,
+    servo_valve::DEF,
+    cylinder::DEF,
+    lpa::DEF,
+    spring_piston::DEF,
+    mass::DEF,
+    rod::DEF,
+];
+
+/// A component type.
+pub struct Def {
+    pub name: &'static str,
+    /// hydraulic ports, in order (flow positive from the first to the second)
+    pub hports: &'static [&'static str],
+    /// mechanical ports
+    pub mports: &'static [&'static str],
+    /// numeric parameters, in their order in the parameter row
+    pub num: &'static [&'static str],
+    /// "number or table" parameters (signals), after the numeric ones in the row
+    pub sig: &'static [&'static str],
+    pub make: fn(&mut Inst) -> Result<(Box<dyn Comp>, Info), String>,
+}
+
+/// What the network needs to know of a component's structure.
+#[derive(Clone, Debug, Default)]
+pub struct Info {
+    /// hydraulic nodes it brings volume or compliance to (they are then not algebraic)
+    pub cap_nodes: Vec<usize>,
+    /// pairs of nodes (or a node and [`GROUND`]) a flow joins that depends on their pressures:
+    /// an algebraic node needs a path of them to a node whose pressure is known
+    pub links: Vec<(usize, usize)>,
+    /// hydraulic nodes its flows reach
+    pub flow_nodes: Vec<usize>,
+    /// mechanical nodes whose motion it carries
+    pub owns: Vec<usize>,
+    /// its recorded signals, in the order [`Component::record`] writes them
+    pub signals: Vec<String>,
+}
+
+/// A component being built: its ports, where its parameters are, and the allocators of
+/// states and auxiliary slots.
+pub struct Inst<'a> {
+    pub name: &'a str,
+    /// hydraulic ports' nodes, in the type's order
+    pub h: Vec<usize>,
+    /// mechanical ports' nodes
+    pub m: Vec<usize>,
+    /// index of its first numeric parameter in the row
+    pub k: usize,
+    /// the base values of its numeric parameters
+    pub num: &'a [f64],
+    pub sig: &'a [Signal],
+    pub states: &'a mut Vec<String>,
+    pub n_aux: &'a mut usize,
+}
+
+impl Inst<'_> {
+    /// A new state named `name`; its index in the state vector.
+    pub fn state(&mut self, name: String) -> usize {
+        self.states.push(name);
+        self.states.len() - 1
+    }
+    /// `n` auxiliary slots (values computed before the flows); the first one's index.
+    pub fn aux(&mut self, n: usize) -> usize {
+        let a = *self.n_aux;
+        *self.n_aux += n;
+        a
+    }
+    /// Parameter `i`'s index in the row.
+    pub fn p(&self, i: usize) -> usize {
+        self.k + i
+    }
+    /// Signal `i`: its constant sits in the row after the numeric parameters.
+    pub fn sig(&self, i: usize) -> Sig {
+        let slot = self.k + self.num.len() + i;
+        match &self.sig[i] {
+            Signal::Const(_) => Sig { slot, shared: None },
+            s => Sig {
+                slot,
+                shared: Some(s.clone()),
+            },
+        }
+    }
+    /// The base value of numeric parameter `i`.
+    pub fn v(&self, i: usize) -> f64 {
+        self.num[i]
+    }
+    pub fn signal_name(&self, what: &str) -> String {
+        format!("{what}_{}", self.name)
+    }
+}
+
+/// A signal parameter: a constant from the row (so a batch can vary it per run) or a shared
+/// table or sine.
+#[derive(Clone, Debug)]
+pub struct Sig {
+    pub slot: usize,
+    pub shared: Option<Signal>,
+}
+
+impl Sig {
+    #[inline]
+    pub fn at<const L: usize>(&self, cx: &super::Cx<'_, L>) -> crate::lanes::V<L> {
+        match &self.shared {
+            None => cx.prm[self.slot],
+            Some(s) => crate::lanes::V::splat(s.at(cx.t, cx.left)),
+        }
+    }
+}
+
+/// A link that counts only when `on` (a leakage that may be 0).
+pub(crate) fn link_if(on: bool, a: usize, b: usize) -> Vec<(usize, usize)> {
+    if on {
+        vec![(a, b)]
+    } else {
+        vec![]
+    }
+}
+
+#[allow(dead_code)]
+pub(crate) const G: usize = GROUND;
