@@ -9,7 +9,8 @@ integrates it with ``solve_ivp`` (Radau, tight tolerances), restarted at every t
   coupled ones by Newton on finite differences, polished to round-off).
 * orifice(A, Δp) = cd·A·sqrt(2/ρ)·ssqrt(Δp); with p_lam > 0 linear (and continuous) below it.
 * Servo valve: xv = kv·sat(u) (static), xv' = (kv·sat(u) − xv)/tau, or
-  xv'' = wn²·(kv·sat(u) − xv) − 2·zeta·wn·xv'; the edges see xv clipped to ±xv_max;
+  xv'' = wn²·(kv·sat(u) − xv) − 2·zeta·wn·xv'; the edges see xv clipped to ±xv_max (and the
+  recorded xv and u are the clipped ones);
   A_PA = A_BT = w·max(0, xv − lap), A_AT = A_PB = w·max(0, −xv − lap);
   QA = orf(A_PA, pP − pA) − orf(A_AT, pA − pT) into A, QB = orf(A_BT, pB − pT) − orf(A_PB, pP − pB) out of B.
 * Cylinder: VA = va0 + aa·x, VB = vb0 − ab·x, leakages −cil·(pA − pB) − cel·pA into A and
@@ -213,7 +214,9 @@ class Reference:
                 q[T] += at_ + bt_
                 q[A] += qa
                 q[B] -= qb
-                sigs.update({f"q_{c}_A": qa, f"q_{c}_B": qb, f"xv_{c}": xv, f"u_{c}": u})
+                # recorded as the valve acts on them: the command clipped at u_max, the spool at xv_max
+                us = min(max(u, -d["u_max"]), d["u_max"])
+                sigs.update({f"q_{c}_A": qa, f"q_{c}_B": qb, f"xv_{c}": xe, f"u_{c}": us})
             elif t_ == "cylinder":
                 A, B, rod = pt["A"], pt["B"], pt["rod"]
                 x, v = mech[rod]
@@ -270,6 +273,12 @@ class Reference:
             return np.array([f[n] for n in self.alg])
 
         if len(self.alg) == 1:
+            # a balance at a neighbour's pressure exactly (no flow anywhere): brentq would stop
+            # within its tolerance, which ssqrt(Δp) near 0 magnifies
+            for c in sorted(set(p.values())):
+                if float(resid(np.array([c]))[0]) == 0.0:
+                    p[self.alg[0]] = c
+                    return p
             lo, hi = -10 * scale, 10 * scale
             x = brentq(lambda v: float(resid(np.array([v]))[0]), lo, hi, xtol=1e-14 * scale, rtol=1e-15,
                        maxiter=500)
@@ -374,17 +383,20 @@ class Reference:
         rows: list[dict[str, float]] = [{}] * len(t_s)
         for t0, t1 in zip(edges, edges[1:]):
             piece = (t0, t1)
-            inside = [k for k, tk in enumerate(t_s) if t0 <= tk <= t1 + 1e-15]
+            eps = 1e-6 * sim["dt"]  # a sample k·save_every·dt may fall a rounding below its breakpoint
+            inside = [k for k, tk in enumerate(t_s) if t0 - eps <= tk <= t1 + eps]
             if y.size:
                 sol = solve_ivp(lambda t, yy, piece=piece: self.rhs(t, yy, piece), (t0, t1), y, method=method, rtol=rtol,
                                 atol=atol, dense_output=True)
                 assert sol.success, sol.message
                 for k in inside:
-                    if t_s[k] < t1 or t1 == sim["t_end"] or not rows[k]:
-                        rows[k] = self.outputs(t_s[k], sol.sol(t_s[k]), piece)
+                    if t_s[k] < t1 - eps or t1 == sim["t_end"] or not rows[k]:
+                        tk = min(max(t_s[k], t0), t1)
+                        rows[k] = self.outputs(tk, sol.sol(tk), piece)
                 y = sol.y[:, -1]
             else:
                 for k in inside:
-                    rows[k] = self.outputs(t_s[k], y, piece)
+                    if t_s[k] < t1 - eps or t1 == sim["t_end"] or not rows[k]:
+                        rows[k] = self.outputs(min(max(t_s[k], t0), t1), y, piece)
         names = list(rows[0])
         return t_s, {n: np.array([r[n] for r in rows]) for n in names}

@@ -123,7 +123,8 @@ def test_orifice_laminar_region_closed_form():
 
 
 def test_orifice_area_table_against_scipy():
-    text = ALGEBRAIC.replace("[node.N]", "[node.N]\nvolume = 1e-6").replace(
+    # a volume node: dt small against its fastest mode (βe/V·∂q/∂p ≈ 8e3 1/s near the opened edge)
+    text = ALGEBRAIC.replace("[node.N]", "[node.N]\nvolume = 1e-5").replace("dt = 1e-5", "dt = 1e-6").replace(
         "area = 1e-6", "area = { t = [0.0, 0.0004, 0.0004, 0.001], a = [0.0, 1e-6, 2e-7, 2e-7] }")
     _against_reference(_net(text), 1e-9)
 
@@ -185,16 +186,17 @@ ports = { body = "rod" }
 """
 
 
-@pytest.mark.parametrize("extra", [
-    "",                                         # static spool, critical centre
-    "tau = 0.002\n",                            # first-order spool
-    "wn = 900.0\nzeta = 0.6\n",                 # second-order spool
-    "lap = 1e-6\nu_max = 0.6\n",                # overlap and an input limit
-    "lap = -1e-6\nxv_max = 5e-6\n",             # underlap and a stroke limit
+# an edge that opens or a clip is a kink in time: RK4 is second order across it (1e-7)
+@pytest.mark.parametrize("extra, tol", [
+    ("", 1e-8),                                 # static spool, critical centre
+    ("tau = 0.002\n", 1e-8),                    # first-order spool
+    ("wn = 900.0\nzeta = 0.6\n", 1e-8),         # second-order spool
+    ("lap = 1e-6\nu_max = 0.6\n", 1e-7),        # overlap and an input limit
+    ("lap = -1e-6\nxv_max = 5e-6\n", 1e-7),     # underlap and a stroke limit
 ])
-def test_servo_valve_cylinder_mass_against_scipy(extra):
+def test_servo_valve_cylinder_mass_against_scipy(extra, tol):
     sc = _net(VALVE.replace('[network.V]\n', '[network.V]\n' + extra))
-    _against_reference(sc, 1e-8)
+    _against_reference(sc, tol)
 
 
 def test_mass_force_table_friction_and_end_stop_against_scipy():
@@ -203,8 +205,9 @@ def test_mass_force_table_friction_and_end_stop_against_scipy():
         'v_eps = 1e-3\n')
     text = text.replace('[network.C]\ntype = "cylinder"\n', '[network.C]\ntype = "cylinder"\nx_max = 1e-4\n'
                         'stop_k = 1e8\nstop_b = 1e4\n')
-    # the stop's force has a kink at contact: RK4 is second order across it
-    r = _against_reference(_net(text), 1e-7)
+    # the stop's force has a kink at contact (and where it lets go): RK4 loses its order across
+    # it; measured 1.2e-6 at dt = 2e-6, 1.6e-7 at 5e-7
+    r = _against_reference(_net(text).replace(**{"sim.dt": 5e-7, "sim.save_every": 200}), 3e-7)
     assert r.metrics["max_x_rod"] > 1e-4  # it reached the stop
 
 
@@ -245,8 +248,9 @@ def test_signal_names_are_the_cores():
     for sc in (Scenario.builtin("pump-valve-cylinder"), _net(VALVE), _net(ALGEBRAIC)):
         info = _core.network_check(sc.core_args())
         assert sorted(info["signals"]) == sorted(sc.model_impl.signal_names(sc.resolved))
-        assert list(info["algebraic"]) == [n for n, k in ehpy.models.network.node_kinds(sc.resolved).items()
-                                           if k == "algebraic"]
+        # an algebraic node between an orifice and a line the core eliminates in closed form
+        assert sorted([*info["algebraic"], *info["eliminated"]]) == sorted(
+            n for n, k in ehpy.models.network.node_kinds(sc.resolved).items() if k == "algebraic")
 
 
 # --- keys in every path ---------------------------------------------------------------------
@@ -254,15 +258,16 @@ def test_signal_names_are_the_cores():
 def test_set_and_batch_overrides_move_the_network():
     sc = _net(ALGEBRAIC)
     areas = np.array([5e-7, 1e-6, 2e-6])
-    b = ehpy.simulate_batch(sc, {"network.o.area": areas, "node.S.pressure": np.array([1e7, 8e6, 6e6]),
+    b = ehpy.simulate_batch(sc, {"network.o.area": areas, "network.line.g": np.array([1e-12, 2e-12, 5e-13]),
                                  "fluid.rho": np.array([800.0, 840.0, 900.0])}, keep="trajectories")
     assert b.status.tolist() == [0, 0, 0]
-    for i, (a, ps, rho) in enumerate(zip(areas, [1e7, 8e6, 6e6], [800.0, 840.0, 900.0])):
-        kq, g = 0.61 * a * math.sqrt(2 / rho), 1e-12
+    ps = 1e7
+    for i, (a, g, rho) in enumerate(zip(areas, [1e-12, 2e-12, 5e-13], [800.0, 840.0, 900.0])):
+        kq = 0.61 * a * math.sqrt(2 / rho)
         s = (-kq + math.sqrt(kq * kq + 4 * g * g * ps)) / (2 * g)
         _close(b["p_N"][i], np.full(b["p_N"].shape[1], ps - s * s), 1e-12, f"p_N[{i}]")
         assert b["final_p_N"][i] == pytest.approx(ps - s * s, rel=1e-12)
-        one = ehpy.simulate(sc.replace(**{"network.o.area": a, "node.S.pressure": ps, "fluid.rho": rho}))
+        one = ehpy.simulate(sc.replace(**{"network.o.area": a, "network.line.g": g, "fluid.rho": rho}))
         assert np.array_equal(one["p_N"], b["p_N"][i])
 
 

@@ -176,7 +176,7 @@ def test_batch_keys_and_nominal():
     sc = _sc()
     m = sc.model_impl
     keys = m.batch_keys(sc.resolved)
-    assert {"network.feed.cd", "network.feed.area", "node.P.volume", "node.S.pressure", "fluid.beta_e",
+    assert {"network.feed.cd", "network.feed.area", "node.P.volume", "fluid.beta_e",
             "network.load.force"} <= set(keys)
     assert "network.V.command" not in keys  # a sine is no number
     assert m.nominal(sc.resolved, "node.P.beta_e") == 1.8e9

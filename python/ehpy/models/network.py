@@ -470,15 +470,13 @@ def nominal(resolved: Mapping[str, Any], key: str) -> float:
 
 def batch_keys(resolved: Mapping[str, Any]) -> list[str]:
     """Numeric keys a batch may override: every numeric component parameter (and every signal
-    parameter given as a number), the volume / p0 / beta_e of every volume node, a constant fixed
-    pressure, and fluid.*."""
+    parameter given as a number), the volume / p0 / beta_e of every volume node, and fluid.*.
+    (A fixed pressure is no batch key: vary it with single runs or a study of replaced scenarios.)"""
     keys = []
     kinds = node_kinds(resolved)
-    for n, d in resolved["node"].items():
+    for n in resolved["node"]:
         if kinds[n] == "volume":
             keys += [f"node.{n}.{k}" for k in ("volume", "p0", "beta_e")]
-        elif kinds[n] == "fixed" and not isinstance(d["pressure"], dict):
-            keys.append(f"node.{n}.pressure")
     for c, d in resolved["network"].items():
         for k, par in COMPONENTS[d["type"]].params.items():
             if not (par.signal and isinstance(d[k], dict)):
