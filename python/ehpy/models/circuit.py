@@ -26,6 +26,7 @@ Metrics: see :data:`METRIC_DOC`.
 from __future__ import annotations
 
 import copy
+import math
 import os
 import re
 from collections.abc import Mapping
@@ -300,7 +301,9 @@ def as_network(resolved: Mapping[str, Any]) -> dict[str, Any]:
         net["rod"] = {"type": "rod", "ports": {"a": "a", "b": "b"}, "m": rod["m"], "i": rod["inertia"],
                       "l": rod["length"], "g": rod["g"]}
     return {"model": "network", "fluid": {"rho": rhos.pop()}, "node": nodes, "network": net,
-            "sim": {k: sim[k] for k in ("t_end", "dt", "method", "save_every", "t_skip")}}
+            # a circuit has no pressure range (its status 2 is a chamber emptied)
+            "sim": {**{k: sim[k] for k in ("t_end", "dt", "method", "save_every", "t_skip")},
+                    "p_min": -math.inf, "p_max": math.inf}}
 
 
 # numeric keys of a batch (ehcore::circuit_batch); ``pump.q_scale`` is a factor on the pump flow
