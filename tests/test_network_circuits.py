@@ -1,6 +1,6 @@
 """The built-in circuits written as networks (ehpy.models.circuit.as_network): the translation is
 checked against the circuit core with the SciPy network reference, and the network core against
-the circuit core (the pinned golden runs), to 1e-9 of scale."""
+the circuit core (the pinned golden runs), to 1e-12 of scale."""
 
 from __future__ import annotations
 
@@ -66,13 +66,13 @@ def test_translation_refuses_what_a_network_cannot_say():
 @pytest.mark.parametrize("name", ["hydcyl", "hydcyl4", "hydrod"])
 def test_network_core_runs_the_circuits(name):
     """The network core on the translated circuits against the circuit core (whose runs the
-    golden set pins): the algebraic solve differs, so 1e-9 of scale, not bit for bit."""
+    golden set pins), to 1e-12 of scale (measured: 2e-15 hydcyl, 3.3e-15 hydcyl4, 3.5e-14 hydrod)."""
     sc = Scenario.builtin(name)
     r = ehpy.simulate(sc)
     n = ehpy.simulate(Scenario(as_network(sc.resolved), f"builtin:{name}"))
     assert n.status == 0 and r.status == 0
     for key, want in _pairs(r):
-        _close(n[key], want, 1e-9, key)
+        _close(n[key], want, 1e-12, key)
     if "rod" in sc.resolved:
         for key, got in _rod(n.signals, sc.get("rod.length")):
-            _close(got, r[key], 1e-9, key)
+            _close(got, r[key], 1e-12, key)
