@@ -6,6 +6,7 @@ mod circuit;
 mod convert;
 mod law;
 mod linear;
+mod network;
 mod servo;
 mod threads;
 
@@ -42,5 +43,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     circuit::register(m)?;
     linear::register(m)?;
     law::register(m)?;
+    network::register(m)?;
     Ok(())
 }

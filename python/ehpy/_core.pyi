@@ -20,6 +20,9 @@ __all__ = [
     "__version__",
     "circuit_guidance",
     "circuit_metric_names",
+    "network_batch",
+    "network_check",
+    "network_run",
     "servo_guidance",
     "servo_law",
     "servo_loop_matrices",
@@ -186,3 +189,16 @@ class ServoStepper:
     def advance(self, u: Any) -> float | None: ...
     def stop(self, status: int) -> None: ...
     def finish(self) -> dict[str, Any]: ...
+
+# --- networks: src/network.rs ---------------------------------------------------------------------
+# plan: {"fluid", "nodes", "mech", "components", "sim"} as docs/architecture.md describes; the
+# result: {"t": (T,), "signals": {name: (n, T)}, "status": (n,) int32, "t_stop": (n,),
+# "message": [str] * n}
+def network_check(plan: dict[str, Any]) -> dict[str, list[str]]: ...
+def network_run(plan: dict[str, Any]) -> dict[str, Any]: ...
+def network_batch(
+    plan: dict[str, Any],
+    keys: list[str],
+    values: npt.NDArray[np.float64],
+    threads: int | None = None,
+) -> dict[str, Any]: ...

@@ -2,6 +2,7 @@
 //! of `V<LANES>`) and the circuit ([`circuit`], one run per task), on the current rayon pool.
 
 pub mod circuit;
+pub mod network;
 pub mod servo;
 
 pub use servo::{

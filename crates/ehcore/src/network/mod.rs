@@ -614,6 +614,10 @@ impl Network {
         })
     }
 
+    pub fn comps_len(&self) -> usize {
+        self.comps.len()
+    }
+
     pub fn n_nodes(&self) -> usize {
         self.node_names.len()
     }
@@ -665,7 +669,7 @@ impl Network {
                 return err_key(format!(
                     "{name} = {v}: the network was built with {name} = {b}, and whether it is {} decides its structure; vary it within that",
                     match k {
-                        Keep::Positive => "zero",
+                        Keep::Positive => "> 0",
                         Keep::Finite => "finite",
                     }
                 ));

@@ -34,8 +34,8 @@ struct Mass {
 
 fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
     let body = i.m[0];
-    let s = i.state(format!("x@{}", i.name));
-    i.state(format!("v@{}", i.name));
+    let s = i.state(format!("{}.x", i.name));
+    i.state(format!("{}.v", i.name));
     let info = Info {
         owns: vec![body],
         ..Info::default()
