@@ -286,7 +286,9 @@ def test_cli_set_changes_a_component(tmp_path, capsys):
     f = tmp_path / "n.toml"
     f.write_text('model = "network"\n' + SOURCE_LAMINAR)
     out = tmp_path / "r.npz"
-    assert main(["simulate", str(f), "--set", "network.leak.g=2e-11", "--out", str(out)]) == 0
+    assert main(["simulate", str(f), "--set", "network.leak.g=2e-11", "--out", str(out),
+                 "--plot", str(tmp_path / "r.png")]) == 0
+    assert (tmp_path / "r.png").stat().st_size > 10_000
     r = np.load(out)
     want = 1e-4 / 2e-11 * (1 - np.exp(-2e-11 * BETA * r["t"] / 1e-4))
     _close(r["p_P"], want, 1e-9)
@@ -300,10 +302,15 @@ def test_pressure_range_flag_is_status_2():
 def test_a_study_of_a_network_runs(tmp_path):
     f = tmp_path / "n.toml"
     f.write_text('model = "network"\n' + ALGEBRAIC)
-    st = ehpy.montecarlo({"scenario": str(f), "n": 8, "seed": 1,
+    st = ehpy.montecarlo({"scenario": str(f), "n": 8, "seed": 1, "set": {"network.line.g": 2e-12},
                           "vary": {"network.o.area": {"dist": "uniform", "low": 5e-7, "high": 2e-6}}},
                          progress=False)
     assert len(st.metrics) == 8 and (st.metrics["status"] == 0).all()
+    # [set] and [vary] reached the run: the closed form of each sample
+    for a, pn in zip(st.metrics["network.o.area"], st.metrics["final_p_N"]):
+        kq, g = 0.61 * a * math.sqrt(2 / RHO), 2e-12
+        s = (-kq + math.sqrt(kq * kq + 4 * g * g * 1e7)) / (2 * g)
+        assert pn == pytest.approx(1e7 - s * s, rel=1e-12)
     assert "network" in st.summary
 
 
