@@ -282,3 +282,11 @@ def test_run_figure_and_files_of_a_network_result(tmp_path):
     assert head == ["t", *names]
     ds = r.to_xarray()
     assert ds["p_A"].attrs["units"] == "Pa" and ds["q_V_A"].attrs["long_name"] == "flow of V at port A"
+
+
+def test_tune_refuses_a_network_in_one_line(tmp_path):
+    f = tmp_path / "n.toml"
+    f.write_text(BASE)
+    with pytest.raises(ScenarioError, match="a network has no controller to tune"):
+        ehpy.tune({"scenario": str(f), "n": 4, "tune": {"keys": {"controller.k1": [1.0, 2.0]}}}, out=tmp_path / "t")
+    assert not (tmp_path / "t").exists()
