@@ -12,8 +12,6 @@ from ehpy import Scenario, _core
 from ehpy.cli import main
 from reference_network import Reference
 
-pytestmark = pytest.mark.skipif(not hasattr(_core, "network_run"), reason="the core has no network_run yet")
-
 RHO, BETA = 840.0, 1.8e9
 
 

@@ -9,11 +9,9 @@ from typing import Any
 import ehpy
 import numpy as np
 import pytest
-from ehpy import Scenario, _core
+from ehpy import Scenario
 from ehpy.models.circuit import as_network
 from reference_network import Reference
-
-core = pytest.mark.skipif(not hasattr(_core, "network_run"), reason="the core has no network_run yet")
 
 
 def _pairs(r: ehpy.Result) -> list[tuple[str, np.ndarray]]:
@@ -62,7 +60,6 @@ def test_translation_refuses_what_a_network_cannot_say():
         as_network(sc.replace(**{"sim.method": "implicit", "sim.force": True}).resolved)
 
 
-@core
 @pytest.mark.parametrize("name", ["hydcyl", "hydcyl4", "hydrod"])
 def test_network_core_runs_the_circuits(name):
     """The network core on the translated circuits against the circuit core (whose runs the

@@ -521,12 +521,10 @@ class NetworkModel(Model):
 
     def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
         resolved = resolve(raw, source)
-        check = getattr(_core, "network_check", None)
-        if check is not None:  # what only the core can tell (a unique solution of the algebraic nodes)
-            try:
-                check(compile_plan(resolved))
-            except ValueError as e:
-                raise ScenarioError(source, "", "", str(e)) from None
+        try:  # what only the core can tell (a unique solution of the algebraic nodes)
+            _core_fn("network_check")(compile_plan(resolved))
+        except ValueError as e:
+            raise ScenarioError(source, "", "", str(e)) from None
         return resolved
 
     def set_key(self, raw: dict[str, Any], resolved: Mapping[str, Any], key: str, value: Any,
