@@ -14,6 +14,7 @@ API = [
     "ehpy.Scenario", "ehpy.Scenario.load", "ehpy.Scenario.loads", "ehpy.Scenario.builtin",
     "ehpy.Scenario.from_arg", "ehpy.Scenario.replace", "ehpy.Scenario.get", "ehpy.Scenario.to_toml",
     "ehpy.Scenario.save",
+    "ehpy.Network", "ehpy.Network.node", "ehpy.Network.add", "ehpy.Network.to_dict", "ehpy.Network.scenario",
     "ehpy.simulate", "ehpy.simulate_batch", "ehpy.montecarlo", "ehpy.sensitivity", "ehpy.tune",
     "ehpy.worst_case", "ehpy.reliability",
     "ehpy.linearize", "ehpy.loop_gain", "ehpy.margins", "ehpy.frequency_response", "ehpy.fit", "ehpy.convergence",

@@ -19,12 +19,14 @@ from .analysis.fit import fit
 from .analysis.frequency import frequency_response
 from .analysis.linear import linearize, loop_gain, margins
 from .errors import ScenarioError
+from .network import Network
 from .result import Result
 from .scenario import Scenario
 from .simulate import BatchResult, simulate, simulate_batch
 
 __all__ = [
     "BatchResult",
+    "Network",
     "Result",
     "Scenario",
     "ScenarioError",

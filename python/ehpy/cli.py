@@ -144,11 +144,11 @@ def check_out_dir(opt: str, path: str | os.PathLike[str]) -> None:
 
 def _check_outputs(args: argparse.Namespace) -> None:
     """Every subcommand's --threads, --plot file and --out folder, checked before any work
-    (simulate and montecarlo check their own files)."""
+    (simulate, montecarlo and network check their own files)."""
     threads = getattr(args, "threads", None)
     if threads is not None and threads < 1:
         raise ScenarioError("--threads", "", threads, "must be an integer >= 1")
-    if args.command in ("simulate", "montecarlo"):
+    if args.command in ("simulate", "montecarlo", "network"):
         return
     if getattr(args, "plot", None):
         check_out_file("--plot", args.plot)
@@ -194,7 +194,7 @@ def _every_key(arg: str) -> str:
     """A scenario with every key written out, each with its unit and meaning as a comment."""
     from ._toml import dumps
     from .scenario import Scenario
-    from .units import DOC, family_of
+    from .units import doc_entry
     sc = Scenario.from_arg(arg)
     data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in sc.resolved.items()}
     foot = []
@@ -208,10 +208,8 @@ def _every_key(arg: str) -> str:
         foot = ["# [controller.model]: the plant the controller and observers assume; every key not set there",
                 "# is the [plant] value (docs/keys.md: plant.m moves the true plant, controller.model.m the",
                 "# controller's model, plant+model.m both)."]
-    doc = DOC[family_of(sc.model)]
-
     def note(key: str) -> str | None:
-        entry = doc.get(key)
+        entry = doc_entry(key, sc.model, sc.resolved)
         if entry is None:
             return None
         unit, meaning = entry
@@ -352,7 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
 SUBCOMMANDS = (("study", "add_montecarlo_parser", "montecarlo", "run a Monte-Carlo study"),
                ("reproduce", "add_reproduce_parser", "reproduce", "the paper's figures and a report"),
                ("study.tuning", "add_parser", "tune", "tune controller gains over a study's sample"),
-               ("study.worst_case", "add_parser", "worst-case", "search the worst plant of a study's uncertainty set"))
+               ("study.worst_case", "add_parser", "worst-case", "search the worst plant of a study's uncertainty set"),
+               ("network", "add_parsers", "network", "networks: draw one"))
 _PIP = {"SALib": "SALib", "yaml": "pyyaml", "sklearn": "scikit-learn"}
 
 

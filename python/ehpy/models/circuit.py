@@ -26,6 +26,7 @@ Metrics: see :data:`METRIC_DOC`.
 from __future__ import annotations
 
 import copy
+import math
 import os
 import re
 from collections.abc import Mapping
@@ -55,6 +56,7 @@ __all__ = [
     "SCHEMA",
     "CircuitModel",
     "G",
+    "as_network",
     "batch_columns",
     "batch_keys",
     "core_args",
@@ -260,6 +262,50 @@ def simulate(resolved: Mapping[str, Any], source: str) -> Any:
     return Result(t, signals, metrics, status, dumps_toml(resolved), "circuit", CIRCUIT_STATUS)
 
 
+def as_network(resolved: Mapping[str, Any]) -> dict[str, Any]:
+    """The circuit as a network scenario (``model = "network"``, docs/networks.md): the pump a
+    flow source into the algebraic node P1 with its leakage a laminar line to the tank T; per
+    cylinder i an orifice P1 → P2_i (algebraic), the line c1 P2_i → P3_i and, without a rod, a
+    spring-piston on P3_i (its oil's beta the node's); with a rod, a cylinder whose chamber A is
+    P3_i and whose chamber B is open to the tank, at the rod's ends a (cylinder 1) and b.
+
+    Raises :class:`ehpy.ScenarioError` for what a network does not take: per-cylinder densities
+    that differ, or ``sim.method = "implicit"``."""
+    sim, pump, valve = resolved["sim"], resolved["pump"], resolved["valve"]
+    rod = resolved.get("rod")
+    if sim["method"] not in ("euler", "rk4"):
+        raise ScenarioError("", "sim.method", sim["method"], 'a network runs "euler" or "rk4"')
+    rhos = {c.get("rho", valve["rho"]) for c in resolved["cylinder"]}
+    if len(rhos) > 1:
+        raise ScenarioError("", "cylinder[i].rho", sorted(rhos), "a network has one fluid density")
+    numbers, _, _ = core_args(resolved)
+    nodes: dict[str, Any] = {"T": {"pressure": 0.0}, "P1": {}}
+    net: dict[str, Any] = {
+        "pump": {"type": "flow-source", "ports": {"a": "T", "b": "P1"}, "q": dict(pump["flow"])},
+        "leak": {"type": "laminar", "ports": {"a": "P1", "b": "T"}, "g": pump["c2"]},
+    }
+    for i, c in enumerate(resolved["cylinder"], 1):
+        nodes[f"P2_{i}"] = {}
+        nodes[f"P3_{i}"] = {"p0": numbers[f"cylinder[{i}].p3_0"], "beta_e": c["beta"]}
+        net[f"valve_{i}"] = {"type": "orifice", "ports": {"a": "P1", "b": f"P2_{i}"},
+                             "cd": c.get("cd", valve["cd"]), "area": dict(c.get("area", valve["area"]))}
+        net[f"line_{i}"] = {"type": "laminar", "ports": {"a": f"P2_{i}", "b": f"P3_{i}"},
+                            "g": c.get("c1", valve["c1"])}
+        if rod:
+            net[f"cyl_{i}"] = {"type": "cylinder", "ports": {"A": f"P3_{i}", "B": "T", "rod": "ab"[i - 1]},
+                               "aa": c["ac"], "ab": c["ac"], "va0": c["v30"], "vb0": 1.0, "cil": 0.0, "cel": 0.0}
+        else:
+            net[f"piston_{i}"] = {"type": "spring-piston", "ports": {"p": f"P3_{i}"}, "ac": c["ac"], "k": c["k"],
+                                  "v0": c["v30"]}
+    if rod:
+        net["rod"] = {"type": "rod", "ports": {"a": "a", "b": "b"}, "m": rod["m"], "i": rod["inertia"],
+                      "l": rod["length"], "g": rod["g"]}
+    return {"model": "network", "fluid": {"rho": rhos.pop()}, "node": nodes, "network": net,
+            # a circuit has no pressure range (its status 2 is a chamber emptied)
+            "sim": {**{k: sim[k] for k in ("t_end", "dt", "method", "save_every", "t_skip")},
+                    "p_min": -math.inf, "p_max": math.inf}}
+
+
 # numeric keys of a batch (ehcore::circuit_batch); ``pump.q_scale`` is a factor on the pump flow
 # table, batch-only (1 = the scenario's flow)
 BATCH_CYLINDER_KEYS = ("k", "ac", "v30", "beta", "p3_0", "cd", "rho", "c1")
@@ -429,6 +475,9 @@ class CircuitModel(Model):
     def set_key(self, raw: dict[str, Any], resolved: Mapping[str, Any], key: str, value: Any,
                 source: str) -> None:
         set_key(raw, resolved, key, value, source)
+
+    def describe(self, resolved: Mapping[str, Any]) -> str:
+        return f"circuit, {len(resolved['cylinder'])} cylinders" + (", rod" if "rod" in resolved else "")
 
     def core_args(self, resolved: Mapping[str, Any]) -> Any:
         return core_args(resolved)
