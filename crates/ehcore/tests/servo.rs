@@ -156,3 +156,29 @@ fn mixed_lag_and_limit_lanes_equal_single_runs() {
         );
     }
 }
+
+#[test]
+fn a_non_finite_held_u_stops_its_lane_before_the_input_limit() {
+    use ehcore::closed_loop::external::External;
+    use ehcore::lanes::V;
+    let mut c = ServoConfig::paper();
+    c.set("sim.control_period", 1e-4).unwrap();
+    c.set("sim.t_end", 0.01).unwrap();
+    c.set("sim.t_skip", 0.0).unwrap();
+    c.set("plant.u_max", 10.0).unwrap(); // ±10 would clip a NaN or an inf to a finite u
+    let cfgs = [&c; 4];
+    let mut e = External::<4>::new(cfgs, [0; 4], false);
+    let mut k = 0;
+    while !e.done() {
+        let bad = if k >= 20 { f64::NAN } else { 0.0 };
+        let inf = if k >= 30 { f64::INFINITY } else { 0.0 };
+        e.advance(V([0.0, bad, 0.0, inf]));
+        k += 1;
+    }
+    let mut m = vec![0.0; 4 * METRICS.len()];
+    let out = e.finish(&mut m);
+    let st: Vec<u8> = out.iter().map(|o| o.status).collect();
+    assert_eq!(st, [0, 1, 0, 1]);
+    assert!((out[1].t_stop - 20e-4).abs() < 1e-12, "{}", out[1].t_stop);
+    assert!((out[3].t_stop - 30e-4).abs() < 1e-12, "{}", out[3].t_stop);
+}

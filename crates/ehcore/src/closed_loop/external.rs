@@ -15,6 +15,7 @@ use crate::control::law::Ctl;
 use crate::control::{dob, levant};
 use crate::lanes::V;
 use crate::model::{cylinder, valve};
+use crate::status::Status;
 
 /// The measurements offered to an external law, in this order (rows of the stepper's output).
 pub const MEAS: [&str; 10] = [
@@ -205,6 +206,21 @@ impl<const L: usize> External<L> {
     fn advance_inner(&mut self, u: V<L>) -> bool {
         if self.done {
             return true;
+        }
+        // a non-finite u ends its lane here, before the input limit could clip it to ±u_max
+        let mut u = u;
+        let mut bad = [false; L];
+        for l in 0..L {
+            if !u.0[l].is_finite() {
+                bad[l] = true;
+                u.0[l] = 0.0;
+            }
+        }
+        if bad.iter().any(|&b| b) {
+            self.stop(bad, Status::NonFinite.code());
+            if self.done {
+                return true;
+            }
         }
         let (v, v_hat, d_hat, d3_hat) = self.estimates();
         let rates = self.observer_rates(v, u);
