@@ -78,14 +78,18 @@ def load_law(spec: str, base: str | os.PathLike[str] | None = None, source: str 
         assert ispec is not None and ispec.loader is not None
         mod = importlib.util.module_from_spec(ispec)
         ispec.loader.exec_module(mod)
-    except Exception as e:  # the user's file: any error is bad input
+    except KeyboardInterrupt:
+        raise
+    except BaseException as e:  # the user's file: any error is bad input, sys.exit() too
         raise ScenarioError(source, key, spec, f"importing it failed: {type(e).__name__}: {e}") from e
     obj = getattr(mod, attr, None)
     if obj is None or not callable(obj):
         raise ScenarioError(source, key, spec, f"{os.fspath(path)} has no callable {attr!r}")
     try:
         law = obj() if isinstance(obj, type) else obj
-    except Exception as e:  # the user's class: a constructor that needs arguments is bad input
+    except KeyboardInterrupt:
+        raise
+    except BaseException as e:  # the user's class: a constructor that needs arguments is bad input
         raise ScenarioError(source, key, spec, f"{attr}() with no arguments failed: {type(e).__name__}: {e}"
                             " (a class is instantiated with no arguments: give its parameters defaults)") from e
     if not callable(law):
@@ -103,7 +107,10 @@ def _check_u(u: Any, n: int, name: str, t: float) -> Any:
         raise LawError(f"law {name!r} returned {type(u).__name__} at t = {t:g} s: u must be a number"
                        + (f" or a float array of shape ({n},)" if n > 1 else ""))
     if isinstance(u, (int, float, np.integer, np.floating)):
-        return float(u)
+        try:
+            return float(u)
+        except OverflowError as e:
+            raise LawError(f"law {name!r} returned an int too large for a float at t = {t:g} s") from e
     try:
         a = np.asarray(u)
         if a.dtype.kind not in "iuf":  # a string "1.0" would convert: refuse it as a string
@@ -194,7 +201,7 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
             reset(n)
         except KeyboardInterrupt:
             raise
-        except Exception as e:  # as a law that raised at its first sample
+        except BaseException as e:  # as a law that raised at its first sample (SystemExit too)
             failure = f"law {name!r} raised in reset({n}): {type(e).__name__}: {e}"
             if scalar:
                 raise LawError(failure) from e
@@ -209,9 +216,9 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
         tk: float = t
         try:
             out = law(tk, meas, ref, state)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:  # Ctrl-C (and SIGTERM) stop the command, not the law
             raise
-        except Exception as e:
+        except BaseException as e:  # SystemExit, GeneratorExit: the law's failure as any error
             failure = f"law {name!r} raised at t = {tk:.9g} s: {type(e).__name__}: {e}"
             if scalar:
                 raise LawError(failure) from e
@@ -234,7 +241,7 @@ def run_law(sc: Scenario, law: Callable[..., Any], overrides: Mapping[str, np.nd
             first = False
         try:
             t = advance(u)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # an int beyond a float: _check_u says so
             t = advance(_check_u(u, n, name, tk))
     if failure is not None:
         st.stop(LAW_ERROR)
