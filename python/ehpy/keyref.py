@@ -54,6 +54,8 @@ def describe(spec: Any) -> tuple[str, str]:
         kind = "integer" if spec.integer else "number"
         if spec.choices is not None:
             allowed = " or ".join(str(c) for c in spec.choices)
+        elif spec.le is not None and spec.ge is not None:
+            allowed = f"{kind} from {_g(spec.ge)} to {_g(spec.le)}"
         elif spec.gt is not None:
             allowed = f"{kind} > {_g(spec.gt)}"
         elif spec.ge is not None:

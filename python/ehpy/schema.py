@@ -35,8 +35,9 @@ MAGNITUDE = (1e-20, 1e20)
 class Num:
     def __init__(self, default: float, *, gt: float | None = None, ge: float | None = None,
                  integer: bool = False, inf: bool = False, choices: tuple[int, ...] | None = None,
-                 magnitude: tuple[float, float] | None = MAGNITUDE, neg_inf: bool = False):
+                 magnitude: tuple[float, float] | None = MAGNITUDE, neg_inf: bool = False, le: float | None = None):
         self.default, self.gt, self.ge, self.integer, self.inf, self.choices = default, gt, ge, integer, inf, choices
+        self.le = le  # an upper bound (inclusive), None: none
         self.magnitude = None if integer else magnitude
         # -inf allowed (a lower limit that is off)
         self.neg_inf = neg_inf
@@ -59,6 +60,8 @@ class Num:
         if self.gt is not None and not v > self.gt:
             raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
         if self.ge is not None and not v >= self.ge:
+            raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
+        if self.le is not None and not v <= self.le:
             raise ScenarioError(source, key, v, f"must be {kind}{self._range()}")
         if self.choices is not None and v not in self.choices:
             raise ScenarioError(source, key, v, f"must be one of {', '.join(map(str, self.choices))}")
@@ -86,6 +89,8 @@ class Num:
                 ok &= a > self.gt
             if self.ge is not None:
                 ok &= a >= self.ge
+            if self.le is not None:
+                ok &= a <= self.le
             if self.choices is not None:
                 ok &= np.isin(a, self.choices)
             if self.magnitude is not None:
@@ -101,10 +106,14 @@ class Num:
         return f" of magnitude {lo:g} to {hi:g} (or 0)" if self.gt is None else f" from {lo:g} to {hi:g}"
 
     def _range(self) -> str:
+        if self.le is not None and self.ge is not None:
+            return f" from {self.ge:g} to {self.le:g}"
         if self.gt is not None:
             return f" > {self.gt:g}"
         if self.ge is not None:
             return f" >= {self.ge:g}"
+        if self.le is not None:
+            return f" <= {self.le:g}"
         return ""
 
 
@@ -185,6 +194,8 @@ def range_text(spec: Num) -> str:
     """The allowed range of a number, as a phrase ("> 0", ">= 0", "one of 1, 2", "finite")."""
     if spec.choices is not None:
         return "one of " + ", ".join(map(str, spec.choices))
+    if spec.le is not None and spec.ge is not None:
+        return f"from {spec.ge:g} to {spec.le:g}"
     if spec.gt is not None:
         return f"> {spec.gt:g}"
     if spec.ge is not None:
@@ -201,5 +212,7 @@ def in_range(spec: Num | None, v: float) -> bool:
     if spec.gt is not None and not v > spec.gt:
         return False
     if spec.choices is not None and v not in spec.choices:
+        return False
+    if spec.le is not None and not v <= spec.le:
         return False
     return not (spec.ge is not None and not v >= spec.ge)

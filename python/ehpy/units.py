@@ -51,7 +51,8 @@ S.update({
                                 "and observers, input held between samples")),
     "sim.t_skip": ("s", "metrics are taken over t ≥ t_skip (skips the start-up transient)"),
     "sim.delay": ("periods", ("measurement delay: the law sees the position (and pressures) of this many "
-                             "control periods ago; needs control_period > 0")),
+                             "control periods ago; needs control_period > 0; at most 20 (the linearised "
+                             "loop carries each delayed sample as a state)")),
     "sim.force": ("-", "run even when the step-size guidance finds dt unstable for the method"),
     "plant.u_max": ("V", "input limit: u is clipped to ±u_max (inf: no limit)"),
     "plant.valve_tau": ("s", "spool time constant; 0: the spool follows u at once"),

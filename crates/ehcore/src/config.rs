@@ -250,6 +250,10 @@ pub struct ServoConfig {
 
 /// Keys of `Sim` and the seed: numeric, but changing them changes the grid, not a lane.
 /// Numeric keys that take whole numbers.
+/// The longest `sim.delay` [control periods]: the linearised loop carries each delayed sample
+/// as a state, so its analysis grows with the delay (at 20 it answers within seconds).
+pub const MAX_DELAY: usize = 20;
+
 pub const INTEGER_KEYS: &[&str] = &[
     "controller.levant_order",
     "noise.seed",
@@ -390,7 +394,7 @@ impl ServoConfig {
                     }
                     "delay" => {
                         self.structure.delay = v as usize;
-                        v >= 0.0 && v.fract() == 0.0 && v <= 1e6
+                        v >= 0.0 && v.fract() == 0.0 && v <= MAX_DELAY as f64
                     }
                     _ => false,
                 },
@@ -569,7 +573,9 @@ impl ServoConfig {
                     let lo = (0..3).map(f64::from).find(|&v| accepts(&key, v));
                     let lo = lo.unwrap_or(f64::NAN);
                     // a delay needs a control period, which the paper's structure has not
-                    let up = if key == "sim.delay" || accepts(&key, lo + 2.0) {
+                    let up = if key == "sim.delay" {
+                        MAX_DELAY as f64
+                    } else if accepts(&key, lo + 2.0) {
                         f64::INFINITY
                     } else {
                         lo + 1.0
@@ -891,6 +897,11 @@ mod schema_tests {
         let lo = by("controller.levant_order");
         assert!(lo.integer && lo.lower == Bound::AtLeast(1.0) && lo.upper == 2.0);
         assert_eq!(by("sim.save_every").lower, Bound::AtLeast(1.0));
+        let d = by("sim.delay");
+        assert!(d.integer && d.lower == Bound::AtLeast(0.0) && d.upper == MAX_DELAY as f64);
+        let mut c = ServoConfig::lab_servo();
+        assert!(c.set("sim.delay", MAX_DELAY as f64).is_ok());
+        assert!(c.set("sim.delay", MAX_DELAY as f64 + 1.0).is_err());
         let paper = ServoConfig::paper();
         for s in &sc {
             assert_eq!(Some(s.default), paper.get(&s.key), "{}", s.key);

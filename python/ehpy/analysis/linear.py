@@ -658,10 +658,10 @@ def tracking_response(sys: Any, omega: np.ndarray) -> np.ndarray:
     omega = np.asarray(omega, dtype=float)
     out = np.zeros(omega.shape, dtype=complex)
     iy = sys.output_labels.index("y")
+    h = np.asarray(sys(np.exp(1j * omega * sys.dt) if sys.dt else 1j * omega))  # once for every input
     for k, name in enumerate(CLOSED_INPUTS[:4]):
         j = sys.input_labels.index(name)
-        h = sys(np.exp(1j * omega * sys.dt) if sys.dt else 1j * omega)
-        out += (1j * omega) ** k * np.asarray(h)[iy, j]
+        out += (1j * omega) ** k * h[iy, j]
     return out
 
 

@@ -65,8 +65,10 @@ def core_num(key: str) -> Num:
     """The schema entry of a core numeric key: its default and bound from the core."""
     _, default, lower, inclusive, upper, kind = CORE_SCHEMA[key]
     integer = kind == "int"
-    if integer and math.isfinite(upper):  # a small closed range reads as its choices
-        return Num(int(default), integer=True, choices=tuple(range(int(lower), int(upper) + 1)))
+    if integer and math.isfinite(upper):
+        if upper - lower <= 2:  # a small closed range reads as its choices
+            return Num(int(default), integer=True, choices=tuple(range(int(lower), int(upper) + 1)))
+        return Num(int(default), integer=True, ge=lower, le=upper)
     bound = FRONT_BOUNDS.get(key) or ({} if lower == -math.inf else {"ge" if inclusive else "gt": lower})
     return Num(int(default) if integer else default, integer=integer, inf=default == math.inf,
                neg_inf=default == -math.inf, **bound)
@@ -216,7 +218,10 @@ class ServoModel(Model):
     def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
         resolved = _resolve_servo(dict(raw), source)
         _check_times(resolved, source)
-        msg = validate_servo(*to_core(resolved))
+        try:
+            msg = validate_servo(*to_core(resolved))
+        except ValueError as e:  # a value the core refuses that the schema let through
+            raise ScenarioError(source, "", "", str(e)) from None
         if msg:
             raise ScenarioError(source, "", "", msg)
         return resolved
