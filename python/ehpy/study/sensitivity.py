@@ -52,6 +52,9 @@ from ..errors import ScenarioError
 from ..result import atomic_write
 
 METHODS = ("sobol", "morris")
+# bootstrap resamples: the intervals settle by a few thousand, and SALib holds resamples × n
+# values per index (1e11 would ask for terabytes)
+MAX_RESAMPLES = 10_000
 KEYS = ("method", "metrics", "second_order", "levels", "resamples", "conf_level")
 SOBOL_COLUMNS = ("S1", "S1_conf", "ST", "ST_conf")
 MORRIS_COLUMNS = ("mu_star", "mu_star_conf", "sigma")
@@ -118,9 +121,10 @@ def _bool(source: str, key: str, v: Any) -> bool:
     return v
 
 
-def _posint(source: str, key: str, v: Any, lo: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ScenarioError(source, key, v, f"must be an integer >= {lo}")
+def _posint(source: str, key: str, v: Any, lo: int, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None and v > hi):
+        raise ScenarioError(source, key, v, f"must be an integer >= {lo}" if hi is None else
+                            f"must be an integer from {lo} to {hi}")
     return int(v)
 
 
@@ -151,7 +155,7 @@ def parse(raw: Any, spec: Any) -> Design:
     levels = _posint(source, "sensitivity.levels", raw.get("levels", 4), 2)
     if levels % 2:
         raise ScenarioError(source, "sensitivity.levels", levels, "must be even (Morris' step of p/(2(p-1)) levels)")
-    resamples = _posint(source, "sensitivity.resamples", raw.get("resamples", 200), 10)
+    resamples = _posint(source, "sensitivity.resamples", raw.get("resamples", 200), 10, MAX_RESAMPLES)
     conf = raw.get("conf_level", 0.95)
     if isinstance(conf, bool) or not isinstance(conf, (int, float)) or not 0 < conf < 1:
         raise ScenarioError(source, "sensitivity.conf_level", conf, "must be a number in (0, 1)")

@@ -71,6 +71,8 @@ TUNE_KEYS = ("keys", "objective", "constraints", "optimizer", "budget", "validat
 FORMAT = "ehpy-tune/1"
 LOG_DECADES = 10.0          # high / low at or above this: the key is searched in log scale
 BIG = 1e12                  # infeasible scores start here (CMA-ES ranks only)
+MAX_VALIDATE = 1_000_000    # fresh validation samples: beyond, the check alone runs for hours
+MAX_SEED = 2 ** 32 - 1      # tune.seed < this (CMA-ES draws with seed + 1, a 32-bit seed)
 
 
 @dataclass
@@ -134,9 +136,10 @@ def _num(source: str, key: str, v: Any) -> float:
     return float(v)
 
 
-def _int(source: str, key: str, v: Any, lo: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ScenarioError(source, key, v, f"must be an integer >= {lo}")
+def _int(source: str, key: str, v: Any, lo: int, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None and v > hi):
+        raise ScenarioError(source, key, v, f"must be an integer >= {lo}" if hi is None else
+                            f"must be an integer from {lo} to {hi}")
     return int(v)
 
 
@@ -220,7 +223,7 @@ def parse(spec: Any) -> TuneSpec:
     d = len(keys)
     popsize = _int(source, "tune.popsize", raw.get("popsize", 4 + int(3 * math.log(d))), 2)
     budget = _int(source, "tune.budget", raw.get("budget", 50 * popsize), popsize)
-    validate = _int(source, "tune.validate", raw.get("validate", 256), 0)
+    validate = _int(source, "tune.validate", raw.get("validate", 256), 0, MAX_VALIDATE)
     sigma0 = _num(source, "tune.sigma0", raw.get("sigma0", 0.25))
     if not 0 < sigma0 <= 1:
         raise ScenarioError(source, "tune.sigma0", sigma0, "must be in (0, 1] (a fraction of each key's range)")
@@ -236,7 +239,8 @@ def parse(spec: Any) -> TuneSpec:
         if not tk.low <= v <= tk.high:
             raise ScenarioError(source, f"tune.start.{k}", v, f"must be within [{tk.low:g}, {tk.high:g}]")
         start[k] = v
-    seed = _int(source, "tune.seed", raw.get("seed", spec.seed), 0)
+    # CMA-ES seeds NumPy's legacy generator with seed + 1, which takes 32 bits
+    seed = _int(source, "tune.seed", raw.get("seed", spec.seed % MAX_SEED), 0, MAX_SEED - 1)
     return TuneSpec(study=spec, controller=controller, keys=keys, metric=metric, stat=stat, constraints=cons,
                     budget=budget, validate=validate, popsize=popsize, sigma0=sigma0, start=start, seed=seed,
                     baseline=baseline)
@@ -318,10 +322,12 @@ def evaluate(ts: TuneSpec, res: Mapping[str, np.ndarray]) -> dict[str, np.ndarra
             continue
         v = np.where(failed, -np.inf, np.asarray(res[k], dtype=float)).max(axis=1)
         cvals[k] = v
-        viol = viol + np.where(np.isfinite(v), np.maximum(0.0, (v - lim) / max(abs(lim), 1e-300)), 1.0)
+        scale = abs(lim) if lim != 0 else 1.0  # a limit of 0: the violation in the metric's own unit
+        viol = viol + np.where(np.isfinite(v), np.maximum(0.0, (v - lim) / scale), 1.0)
     viol = viol + np.where(np.isfinite(obj), 0.0, 1.0) * (rate >= 1)
     feasible = (viol <= 0) & np.isfinite(obj)
-    score = np.where(feasible, obj, BIG * (1.0 + viol + np.where(np.isfinite(obj), 0.0, 1.0)))
+    with np.errstate(over="ignore"):  # a huge violation ranks last as +inf
+        score = np.where(feasible, obj, BIG * (1.0 + viol + np.where(np.isfinite(obj), 0.0, 1.0)))
     return {"objective": obj, "failure_rate": rate, "violation": viol, "feasible": feasible, "score": score,
             "n": np.full(len(obj), n), **{f"max_{k}" if not k.startswith("max") else k: v for k, v in cvals.items()}}
 
@@ -413,8 +419,8 @@ def tune(study: Any, out: str | os.PathLike | None = None, *, resume: bool = Fal
     t0 = time.perf_counter()
     spec = load_study(study)
     ts = parse(spec)
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise ScenarioError("--threads", "", threads, "must be an integer >= 1")
+    from ..simulate import check_threads
+    check_threads(threads)
     outdir = Path(out) if out is not None else default_out(ts)
     path = outdir / "tune.json"
     digest = ts.hash()
@@ -458,7 +464,7 @@ def tune(study: Any, out: str | os.PathLike | None = None, *, resume: bool = Fal
                                 "(it asks other candidates); choose another --out")
         es.tell(list(saved), list(h["score"]))
         i = int(np.argmin(h["score"]))
-        if h["score"][i] < best_score:
+        if h["score"][i] < best_score or best_g is None:
             best_score, best_g = h["score"][i], h["gains"][i]
     done_before = int(data["evaluations"])
     runs_now = 0
@@ -479,7 +485,7 @@ def tune(study: Any, out: str | os.PathLike | None = None, *, resume: bool = Fal
             sc = ev["score"]
             es.tell(list(Z), list(map(float, sc)))
             i = int(np.argmin(sc))
-            if sc[i] < best_score:
+            if sc[i] < best_score or best_g is None:  # an all-infinite generation still has a best
                 best_score, best_g = float(sc[i]), list(map(float, G[i]))
             data["evaluations"] += len(G)
             feas = ev["feasible"]
@@ -635,20 +641,22 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(f"{d['study']}: {d['evaluations']} candidates × {d['samples']} samples "
           f"({len(d['history'])} generations) in {r.elapsed:.1f} s")
     t = d["target"]
+
+    def f(x: Any) -> str:
+        return "inf (failures)" if x is None or not math.isfinite(x) else f"{x:.6g}"
     print(f"best ({'feasible' if d['feasible'] else 'NOT feasible'}): "
           + ", ".join(f"{k} = {v:.6g}" for k, v in d["best"].items()))
-    print(f"training {t['stat']} of {t['metric']}: {d['objective']:.6g} (scenario's own gains "
-          f"{d['baseline_objective']:.6g})")
+    print(f"training {t['stat']} of {t['metric']}: {f(d['objective'])} (scenario's own gains "
+          f"{f(d['baseline_objective'])})")
     v = d.get("validation")
     if v:
-        def f(x: Any) -> str:
-            return "inf (failures)" if x is None else f"{x:.6g}"
         print(f"validation on {v['n']} fresh samples: tuned {f(v['tuned'])}, own gains {f(v['baseline'])}")
     print(f"tune:     {r.out / 'tune.json'}")
     for p in r.plots:
         print(f"plot:     {p}")
     if not d["feasible"]:
         import sys
-        print("ehpy: no feasible gains found (the constraints hold for none)", file=sys.stderr)
+        print(f"ehpy: no candidate was feasible: the constraints held for none of the {d['evaluations']} "
+              f"evaluated (see {r.out / 'tune.json'})", file=sys.stderr)
         return 3
     return 0
