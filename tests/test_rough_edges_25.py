@@ -163,7 +163,7 @@ class ExitsInReset:
 @pytest.mark.parametrize("name", ["exits", "gen", "big", "ExitsInReset"])
 def test_item2_cli_simulate_says_status_5(tmp_path, name):
     (tmp_path / "laws.py").write_text(LAWS)
-    rc, out, err = run("simulate", "paper", "--set", "sim.t_end=0.05", "--set", "sim.t_skip=0",
+    rc, _out, err = run("simulate", "paper", "--set", "sim.t_end=0.05", "--set", "sim.t_skip=0",
                        "--set", f"sim.control_period={TC}", "--controller", f"laws.py:{name}", cwd=tmp_path)
     one_line(rc, err, 3, "status 5")
 
@@ -172,7 +172,7 @@ def test_item2_cli_simulate_says_status_5(tmp_path, name):
                          ids=["exit0", "exit3", "generator"])
 def test_item2_a_law_file_that_exits_at_import_is_bad_input(tmp_path, body):
     (tmp_path / "laws.py").write_text(body + "def law(t, m, r, s):\n    return 0.0\n")
-    rc, out, err = run("simulate", "paper", "--set", f"sim.control_period={TC}", "--controller", "laws.py:law",
+    rc, _out, err = run("simulate", "paper", "--set", f"sim.control_period={TC}", "--controller", "laws.py:law",
                        cwd=tmp_path)
     one_line(rc, err, 2, "importing it failed")
     with pytest.raises(ScenarioError, match="importing it failed"):
@@ -220,7 +220,7 @@ plots = false
                          ids=["max_abs_u-0", "ps-1e3"])
 def test_item3_tune_with_no_feasible_candidate_says_so(tmp_path, extra, constraints):
     (tmp_path / "t.toml").write_text(TUNE.format(extra=extra, constraints=constraints, tune=""))
-    rc, out, err = run("tune", "t.toml", "--out", "o", cwd=tmp_path)
+    rc, _out, err = run("tune", "t.toml", "--out", "o", cwd=tmp_path)
     one_line(rc, err, 3, "no candidate was feasible")
     data = json.loads((tmp_path / "o" / "tune.json").read_text())
     assert data["feasible"] is False and data["complete"] is True
@@ -229,7 +229,7 @@ def test_item3_tune_with_no_feasible_candidate_says_so(tmp_path, extra, constrai
 @pytest.mark.parametrize("seed", [2 ** 32, 2 ** 63])
 def test_item3_a_tune_seed_beyond_32_bits_is_bad_input(tmp_path, seed):
     (tmp_path / "t.toml").write_text(TUNE.format(extra="", constraints="max_abs_u = 100.0", tune=f"seed = {seed}"))
-    rc, out, err = run("tune", "t.toml", "--out", "o", cwd=tmp_path)
+    rc, _out, err = run("tune", "t.toml", "--out", "o", cwd=tmp_path)
     one_line(rc, err, 2, "tune.seed")
     assert not (tmp_path / "o").exists()
 
@@ -296,7 +296,7 @@ def test_item5_the_bound_is_in_the_key_reference():
 @pytest.mark.parametrize("cmd", [["simulate", "lab-servo"], ["stability", "lab-servo"], ["linearize", "lab-servo"]])
 @pytest.mark.parametrize("v", ["1000", "9007199254740992"])
 def test_item5_cli_refuses_a_huge_delay_at_once(cmd, v):
-    rc, out, err = run(*cmd, "--set", f"sim.delay={v}")
+    rc, _out, err = run(*cmd, "--set", f"sim.delay={v}")
     one_line(rc, err, 2, "sim.delay")
 
 
@@ -318,7 +318,7 @@ def test_item6_sensitivity_resamples_has_an_upper_bound():
 def test_item6_tune_validate_has_an_upper_bound(tmp_path):
     (tmp_path / "t.toml").write_text(
         TUNE.format(extra="", constraints="max_abs_u = 100.0", tune="").replace("validate = 4", "validate = 1000000000"))
-    rc, out, err = run("tune", "t.toml", "--out", "o", cwd=tmp_path)
+    rc, _out, err = run("tune", "t.toml", "--out", "o", cwd=tmp_path)
     one_line(rc, err, 2, "tune.validate")
     assert not (tmp_path / "o").exists()
 
@@ -366,7 +366,7 @@ def test_item6_cli_fit_prints_a_line_per_iteration(tmp_path):
 @pytest.mark.parametrize("args, what", [(["--threads", "100000"], "--threads"), (["--scheduler", "junk"], "junk")],
                          ids=["threads", "scheduler"])
 def test_item7_montecarlo_refuses_bad_threads_and_scheduler(tmp_path, args, what):
-    rc, out, err = run("montecarlo", "robustness", "--n", "2", "--out", "o", *args, cwd=tmp_path)
+    rc, _out, err = run("montecarlo", "robustness", "--n", "2", "--out", "o", *args, cwd=tmp_path)
     one_line(rc, err, 2, what)
     assert not (tmp_path / "o").exists()
 
@@ -377,7 +377,7 @@ def test_item7_montecarlo_refuses_bad_threads_and_scheduler(tmp_path, args, what
 def test_item7_every_command_refuses_too_many_threads(tmp_path, cmd):
     (tmp_path / "t.toml").write_text(TUNE.format(extra="", constraints="max_abs_u = 100.0", tune=""))
     (tmp_path / "log.csv").write_text("t,u,y\n" + "\n".join(f"{k * 1e-4:.6g},0.1,0.0" for k in range(200)) + "\n")
-    rc, out, err = run(*[a.format(d=tmp_path) for a in cmd], "--threads", "100000", cwd=tmp_path)
+    rc, _out, err = run(*[a.format(d=tmp_path) for a in cmd], "--threads", "100000", cwd=tmp_path)
     one_line(rc, err, 2, "--threads")
 
 
@@ -390,7 +390,7 @@ def test_item8_replacing_the_cylinder_list_by_a_number_is_a_scenario_error():
     with pytest.raises(ScenarioError, match="cylinder"):
         sc.replace(**{"cylinder": 2.0, "cylinder[1].k": 3.0})
     with pytest.raises(ScenarioError, match="cylinder"):
-        sc.replace(**{"cylinder": 2.0})
+        sc.replace(cylinder=2.0)
 
 
 @pytest.mark.parametrize("v", [float("nan"), float("inf"), -1.0, "x"])
@@ -457,7 +457,7 @@ def test_item9_sigterm_during_reproduce_exits_143(tmp_path, moment):
                     break
         assert p.poll() is None, "the child ended before the signal"
         p.send_signal(signal.SIGTERM)
-        rest, more = p.communicate(timeout=LIMIT)
+        _rest, more = p.communicate(timeout=LIMIT)
         err.append(more)
     finally:
         if p.poll() is None:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
+from .result import check_out_dir, check_out_file
 from .status import OK
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_NOT_OK, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -85,25 +86,6 @@ def _remove_stale_temporaries(path: str | os.PathLike[str]) -> None:
             pass
 
 
-def check_out_file(opt: str, path: str | os.PathLike[str]) -> None:
-    """Refuses, before any work, an output file that could not be written: a directory, a
-    place under a file or a missing / unwritable folder."""
-    p = Path(path)
-    parent = p.parent if str(p.parent) else Path(".")
-    why = None
-    if p.is_dir():
-        why = "is a directory; give a file name"
-    elif not parent.exists():
-        why = f"folder {parent} does not exist" if not any(q.is_file() for q in parent.parents) and not \
-            parent.is_file() else f"{parent} is under a file, not a folder"
-    elif not parent.is_dir():
-        why = f"{parent} is a file, not a folder"
-    elif not os.access(parent, os.W_OK | os.X_OK):
-        why = f"folder {parent} is not writable"
-    if why:
-        raise ScenarioError(opt, opt, str(path), why)
-
-
 def _first_sentence(text: str, width: int = 100, lines: int = 3) -> list[str]:
     """The first sentence of a file's leading comment block, wrapped (at most ``lines`` lines)."""
     import itertools
@@ -117,25 +99,11 @@ def _first_sentence(text: str, width: int = 100, lines: int = 3) -> list[str]:
         if len(out) > lines else out
 
 
-def check_out_dir(opt: str, path: str | os.PathLike[str]) -> None:
-    """Refuses, before any work, an output folder that is a file, sits under a file or could not
-    be made in its nearest existing folder (nothing is created here)."""
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise ScenarioError(opt, opt, str(path), "is a file, not a folder")
-    near = next(q for q in (p, *p.parents) if q.exists() or q == Path(q.anchor or "."))
-    if not near.is_dir():
-        raise ScenarioError(opt, opt, str(path), f"{near} is a file, not a folder")
-    if not os.access(near, os.W_OK | os.X_OK):
-        raise ScenarioError(opt, opt, str(path), f"folder {near} is not writable")
-
-
 def _check_outputs(args: argparse.Namespace) -> None:
     """Every subcommand's --threads, --plot file and --out folder, checked before any work
-    (simulate and montecarlo check their own files)."""
-    threads = getattr(args, "threads", None)
-    if threads is not None and threads < 1:
-        raise ScenarioError("--threads", "", threads, "must be an integer >= 1")
+    (simulate checks its own files, montecarlo its folder with the study's lock)."""
+    from .simulate import check_threads
+    check_threads(getattr(args, "threads", None))
     if args.command in ("simulate", "montecarlo"):
         return
     if getattr(args, "plot", None):
@@ -354,8 +322,28 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+_stopping: list[int] = []  # the signal that is stopping this command, once one has
+
+
 def _terminate(signum: int, frame: object) -> None:
+    _stopping.append(signum)
+    if len(_stopping) > 2:  # the clean-up hangs (or something swallowed the first): end now
+        _exit_now(128 + signum)
+    if len(_stopping) > 1:  # already stopping: a second signal must not cut the clean-up short
+        return
     raise Terminated(signum)
+
+
+def _exit_now(code: int) -> None:
+    """Ends the process at once after a SIGTERM or SIGHUP, once the clean-up (the finally
+    blocks the signal unwound) has run: the interpreter's finalisation is skipped, where an
+    extension whose import the signal cut short (matplotlib's ft2font) can abort the process."""
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def _install_signal_handlers() -> dict[int, object]:
@@ -373,10 +361,11 @@ def _install_signal_handlers() -> dict[int, object]:
 
 def main(argv: list[str] | None = None) -> int:
     import warnings
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    old = _install_signal_handlers()
+    _stopping.clear()
+    old = _install_signal_handlers()  # first: a signal while the commands load is handled too
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
         with warnings.catch_warnings():
             # the step-size warnings as one line each, without a source line
             from .guidance import StepSizeWarning
@@ -390,7 +379,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as e:
         sig = getattr(e, "signum", None)
         print("ehpy: interrupted" + (f" ({signal.Signals(sig).name})" if sig else ""), file=sys.stderr)
-        return 128 + sig if sig else EXIT_INTERRUPTED
+        if sig:
+            _exit_now(128 + sig)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:
         return EXIT_FAILED
     finally:

@@ -221,6 +221,8 @@ def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = Tru
     """Runs everything and writes figures, report.md and numbers.json to `out` (atomically)."""
     t0 = time.perf_counter()
     out = Path(out)
+    # matplotlib before the runs: a signal then never lands in its import in the middle of the work
+    from .plots.paper import paper_figures
     R, S = run_all(progress)
     a = R["paper_dob"]
     bc = analysis.bound_check(a, S["paper_dob"].resolved, t0=T_SKIP)
@@ -250,7 +252,6 @@ def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = Tru
     }
     tmp = Path(tempfile.mkdtemp(prefix=".ehpy-reproduce-", dir=out.parent if out.parent.exists() else None))
     try:
-        from .plots.paper import paper_figures  # matplotlib only when drawing
         figs = paper_figures(tmp, R, rep.v3_bound, T_SKIP)
         text = build_report(R, S, figs, bc, numbers, time.perf_counter() - t0)
         (tmp / "report.md").write_text(text)

@@ -42,6 +42,49 @@ def atomic_write(path: str | os.PathLike[str], write: Any, suffix: str = "") -> 
         raise
 
 
+def check_out_file(opt: str, path: str | os.PathLike[str]) -> None:
+    """Refuses, before any work, an output file that could not be written: a directory, a
+    place under a file, a missing folder or one where no file can be made."""
+    from .errors import ScenarioError
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    why = None
+    if p.is_dir():
+        why = "is a directory; give a file name"
+    elif not parent.exists():
+        why = f"folder {parent} does not exist" if not any(q.is_file() for q in parent.parents) and not \
+            parent.is_file() else f"{parent} is under a file, not a folder"
+    elif not parent.is_dir():
+        why = f"{parent} is a file, not a folder"
+    if why:
+        raise ScenarioError(opt, opt, str(path), why)
+    _probe(opt, path, parent)
+
+
+def check_out_dir(opt: str, path: str | os.PathLike[str]) -> None:
+    """Refuses, before any work, an output folder that is a file, sits under a file or could not
+    be made or written in its nearest existing folder (nothing is left behind)."""
+    from .errors import ScenarioError
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ScenarioError(opt, opt, str(path), "is a file, not a folder")
+    near = next(q for q in (p, *p.parents) if q.exists() or q == Path(q.anchor or "."))
+    if not near.is_dir():
+        raise ScenarioError(opt, opt, str(path), f"{near} is a file, not a folder")
+    _probe(opt, path, near)
+
+
+def _probe(opt: str, path: str | os.PathLike[str], folder: Path) -> None:
+    # write permission bits say nothing for root or on procfs and read-only mounts: try it
+    from .errors import ScenarioError
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".ehpy-probe-", dir=folder)
+    except OSError as e:
+        raise ScenarioError(opt, opt, str(path), f"folder {folder} is not writable ({e.strerror})") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
 class Result:
     """One simulated run, as :func:`ehpy.simulate` returns it.
 

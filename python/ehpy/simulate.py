@@ -248,6 +248,16 @@ def simulate_batch(scenario: Scenario | str | os.PathLike, overrides: Mapping[st
 _MAX_THREADS = max(256, 4 * (os.cpu_count() or 1))
 
 
+def check_threads(threads: Any, opt: str = "--threads") -> int | None:
+    """A thread count as every command takes it (None: all cores), else a ScenarioError."""
+    if threads is None:
+        return None
+    if isinstance(threads, (bool, np.bool_)) or not isinstance(threads, (int, np.integer)) \
+            or not 1 <= threads <= _MAX_THREADS:
+        raise ScenarioError(opt, "", threads, f"must be an integer from 1 to {_MAX_THREADS}")
+    return int(threads)
+
+
 def _count_arg(name: str, v: Any, lo: int, hi: int, none_ok: bool = False) -> Any:
     if v is None and none_ok:
         return None

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,9 @@ from ..scenario import Scenario
 REL_STEP = 1e-6
 #: Fewest samples accepted, and per fitted parameter.
 MIN_SAMPLES, PER_PARAMETER = 20, 10
+# the largest log a fit takes: every iteration replays it P + 1 times with trajectories kept
+MAX_ROWS = 1_000_000
+MAX_REPLAY_STEPS = 50_000_000  # integration steps of one replay (500 s of plant at dt = 1e-5 s)
 #: Keys that cannot be fitted from an open-loop replay.
 _NOT_FITTED = ("sim.", "controller.", "reference.", "noise.")
 
@@ -145,6 +149,9 @@ def _check_data(cols: dict[str, np.ndarray], src: str, n_keys: int,
         if bad.any():
             i = int(np.argmax(bad))
             raise ScenarioError(src, f"{k}[{i}]", float(v[i]), "NaN or infinite value: every sample must be finite")
+    if n > MAX_ROWS:
+        raise ScenarioError(src, "t", f"{n} rows", f"too many rows: a fit takes at most {MAX_ROWS} (each "
+                            "iteration replays the whole log); decimate it or fit a window")
     need = max(MIN_SAMPLES, PER_PARAMETER * n_keys)
     if n < need:
         raise ScenarioError(src, "t", f"{n} samples", f"too few samples: at least {need} needed for {n_keys} parameter(s)")
@@ -184,8 +191,21 @@ def _check_keys(sc: Scenario, keys: Sequence[str]) -> dict[str, float]:
     return out
 
 
+def _check_replay(sc: Scenario, t: np.ndarray, src: str) -> None:
+    """Refuses a replay that would take absurdly many steps (a time base in ms read as s)."""
+    n = len(t)
+    h = (t[-1] - t[0]) / (n - 1)
+    dt0 = sc.resolved["sim"]["dt"]
+    steps = (n - 1) * max(1, math.ceil(h / dt0 - 1e-9))
+    if steps > MAX_REPLAY_STEPS:
+        raise ScenarioError(src, "t", f"step {h:.6g} s over {t[-1] - t[0]:.6g} s",
+                            f"the replay would take {steps:.3g} steps of sim.dt = {dt0:g} s (at most "
+                            f"{MAX_REPLAY_STEPS:.0e}): is t in seconds? (a log in ms must be divided by 1000)")
+
+
 def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | str | os.PathLike[str],
-        keys: Sequence[str], *, threads: int | None = None, max_nfev: int = 100) -> FitResult:
+        keys: Sequence[str], *, threads: int | None = None, max_nfev: int = 100,
+        progress: bool = False) -> FitResult:
     """Estimate plant parameters from logged data.
 
     The data are t, u, y (and x3, or pa and pb); the logged u is replayed open loop and the
@@ -214,7 +234,9 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     threads : int, optional
         Threads for the batches.
     max_nfev : int
-        Iteration budget of ``scipy.optimize.least_squares``.
+        Iteration budget of ``scipy.optimize.least_squares`` (at least 1).
+    progress : bool
+        Print one line per iteration (its cost and estimates) on stderr.
 
     Returns
     -------
@@ -225,7 +247,8 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     Raises
     ------
     ScenarioError
-        Missing column, NaN, a non-uniform time base, too few samples, an unknown key.
+        Missing column, NaN, a non-uniform time base, too few or too many samples (more than
+        1e6 rows, or a replay of more than 5e7 steps), an unknown key, a bad ``max_nfev``.
 
     Examples
     --------
@@ -247,9 +270,12 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     sc = _as_scenario(scenario)
     if sc.model != "servo":
         raise ScenarioError(sc.source, "model", sc.model, "fitting replays the servo plant: model = \"servo\"")
+    if isinstance(max_nfev, bool) or not isinstance(max_nfev, int) or max_nfev < 1:
+        raise ScenarioError("fit", "max_nfev", max_nfev, "must be an integer >= 1 (the least-squares evaluations)")
     cols, src = load_data(data)
     p0 = _check_keys(sc, list(keys))
     t, u, channels = _check_data(cols, src, len(p0), sc.get("plant.cylinder") == "two-chamber")
+    _check_replay(sc, t, src)
     # the start is the scenario's x0: a noisy first sample would bias the whole fit
     run = replay_scenario(sc, t, u)
     names = list(p0)
@@ -290,6 +316,11 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
         rs = runs(th)
         if rs[0] is None:
             raise ScenarioError(src, "", "", "the replay failed at the current estimate (a non-finite state)")
+        if progress:
+            fails["it"] = fails.get("it", 0) + 1
+            est = ", ".join(f"{k} = {theta[j] * base[j]:.6g}" for j, k in enumerate(names))
+            print(f"fit: iteration {fails['it']}, cost {0.5 * float(rs[0] @ rs[0]):.6g}, {est}", file=sys.stderr,
+                  flush=True)
         cols_j = []
         for j in range(len(theta)):
             rj = rs[j + 1]
@@ -364,7 +395,7 @@ def cmd_fit(args: Any) -> int:
     from ..cli import _scenario
     sc = _scenario(args.scenario, args.set)
     keys = [k.strip() for k in args.keys.split(",") if k.strip()]
-    res = fit(args.data, sc, keys, threads=args.threads)
+    res = fit(args.data, sc, keys, threads=args.threads, progress=True)
     print(f"{res.source}: {len(res.t)} samples, {res.nfev} evaluations, {res.njev} Jacobians (one batch each)"
           f"{'' if res.success else ' (not converged: ' + res.message + ')'}")
     for k, v in res.estimates.items():

@@ -184,6 +184,10 @@ def frequency_response(sc: Scenario | str | os.PathLike[str], freqs: Sequence[fl
         raise ScenarioError(sc.source, "controller.kind", "none", "a frequency response needs a law to close the loop")
     if not (isinstance(periods, int) and periods >= 2):
         raise ScenarioError("--periods", "periods", periods, "must be an integer >= 2")
+    if t_settle is not None and (isinstance(t_settle, bool) or not isinstance(t_settle, (int, float))
+                                 or not math.isfinite(t_settle) or t_settle < 0):
+        raise ScenarioError(sc.source, "t_settle", t_settle, "must be a finite number >= 0 [s] (the transient "
+                            "discarded), or None for the loop's own settling time")
     period = sc.resolved["sim"]["control_period"]
     if freqs is None:
         top = DEFAULT_RANGE[1] if period <= 0 else min(DEFAULT_RANGE[1], 0.4 / period)

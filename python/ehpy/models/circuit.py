@@ -346,6 +346,10 @@ def set_key(raw: dict[str, Any], resolved: Mapping[str, Any], key: str, value: A
     if at is not None:
         i, f = at
         cyls = raw.setdefault("cylinder", [{} for _ in resolved["cylinder"]])
+        if not isinstance(cyls, list) or len(cyls) <= i or not isinstance(cyls[i], dict):
+            # an earlier change in the same replace() set "cylinder" to something else
+            raise ScenarioError(source, "cylinder", cyls, "must be one or more [[cylinder]] tables (set one "
+                                "cylinder's field as cylinder[i].FIELD)")
         cyls[i][f] = value
         return
     if key == "pump.q_scale":

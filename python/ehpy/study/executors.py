@@ -71,6 +71,7 @@ def _get_client(client: Any) -> tuple[Any, bool]:
                 from None
         try:
             return Client(client, timeout="10s"), True
-        except (OSError, TimeoutError) as e:
-            raise ScenarioError("--scheduler", "", client, f"cannot connect: {e}") from None
+        except (OSError, TimeoutError, ValueError) as e:  # ValueError: not an address
+            raise ScenarioError("--scheduler", "", client, f"cannot connect: {e} (give HOST:PORT, e.g. "
+                                "tcp://127.0.0.1:8786)") from None
     return client, False

@@ -21,20 +21,13 @@ LOCK = ".lock"
 
 def check_out_dir(outdir: Path) -> None:
     """Refuses, before any work, an output directory that is a file, sits under a file or cannot
-    be created or written."""
-    if outdir.exists() and not outdir.is_dir():
-        raise ScenarioError("--out", "--out", str(outdir), "is a file, not a directory; choose a directory")
-    for q in outdir.parents:
-        if q.exists():
-            if not q.is_dir():
-                raise ScenarioError("--out", "--out", str(outdir), f"{q} is a file, not a directory")
-            break
+    be created or written (the command line's check), then creates it."""
+    from ..result import check_out_dir as check
+    check("--out", outdir)
     try:
         outdir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ScenarioError("--out", "--out", str(outdir), f"cannot create the directory ({e.strerror})") from None
-    if not os.access(outdir, os.W_OK | os.X_OK):
-        raise ScenarioError("--out", "--out", str(outdir), "the directory is not writable")
 
 
 @contextlib.contextmanager

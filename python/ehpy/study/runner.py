@@ -84,8 +84,8 @@ def run_study(study: Any, out: str | os.PathLike | None = None, client: Any = No
     before any run starts. Returns a :class:`Study`."""
     t0 = time.perf_counter()
     spec = load_study(study)
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise ScenarioError("--threads", "", threads, "must be an integer >= 1")
+    from ..simulate import check_threads
+    check_threads(threads)
     if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
         raise ScenarioError("--chunk-size", "", chunk_size, "must be an integer >= 1")
     cl, own = _get_client(client)
