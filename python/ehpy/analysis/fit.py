@@ -26,6 +26,9 @@ from ..scenario import Scenario
 REL_STEP = 1e-6
 #: Fewest samples accepted, and per fitted parameter.
 MIN_SAMPLES, PER_PARAMETER = 20, 10
+# the largest log a fit takes: every iteration replays it P + 1 times with trajectories kept
+MAX_ROWS = 1_000_000
+MAX_REPLAY_STEPS = 50_000_000  # integration steps of one replay (500 s of plant at dt = 1e-5 s)
 #: Keys that cannot be fitted from an open-loop replay.
 _NOT_FITTED = ("sim.", "controller.", "reference.", "noise.")
 #: Default bounds: the start value times and divided by this.
@@ -236,6 +239,9 @@ def _check_data(cols: dict[str, np.ndarray], src: str, n_keys: int,
         if bad.any():
             i = int(np.argmax(bad))
             raise ScenarioError(src, f"{k}[{i}]", float(v[i]), "NaN or infinite value: every sample must be finite")
+    if n > MAX_ROWS:
+        raise ScenarioError(src, "t", f"{n} rows", f"too many rows: a fit takes at most {MAX_ROWS} (each "
+                            "iteration replays the whole log); decimate it or fit a window")
     need = max(MIN_SAMPLES, PER_PARAMETER * n_keys)
     if n < need:
         raise ScenarioError(src, "t", f"{n} samples", f"too few samples: at least {need} needed for {n_keys} parameter(s)")
@@ -394,6 +400,8 @@ def _network_replay(sc: Scenario, cols: dict[str, np.ndarray], src: str,
                             + ", ".join(sorted(names)) + f"); of these it has {', '.join(cols) or 'none'}")
     t = cols["t"]
     n = len(t)
+    if n > MAX_ROWS:
+        raise ScenarioError(src, "t", f"{n} rows", f"too many rows: a fit takes at most {MAX_ROWS}")
     for k, v in [("t", t), *((f"u_{c}", u) for c, u in commands.items()), *channels.items()]:
         if len(v) != n:
             raise ScenarioError(src, k, f"{len(v)} samples", f"must have as many samples as t ({n})")
@@ -415,6 +423,16 @@ def _network_replay(sc: Scenario, cols: dict[str, np.ndarray], src: str,
     changes: dict[str, Any] = {"sim.dt": h / sub, "sim.save_every": sub, "sim.t_end": (n - 1) * h, "sim.t_skip": 0.0}
     changes.update({f"network.{c}.command": {"t": tt, "u": [float(x) for x in u]} for c, u in commands.items()})
     return t, channels, sc.replace(**changes)
+def _check_replay(sc: Scenario, t: np.ndarray, src: str) -> None:
+    """Refuses a replay that would take absurdly many steps (a time base in ms read as s)."""
+    n = len(t)
+    h = (t[-1] - t[0]) / (n - 1)
+    dt0 = sc.resolved["sim"]["dt"]
+    steps = (n - 1) * max(1, math.ceil(h / dt0 - 1e-9))
+    if steps > MAX_REPLAY_STEPS:
+        raise ScenarioError(src, "t", f"step {h:.6g} s over {t[-1] - t[0]:.6g} s",
+                            f"the replay would take {steps:.3g} steps of sim.dt = {dt0:g} s (at most "
+                            f"{MAX_REPLAY_STEPS:.0e}): is t in seconds? (a log in ms must be divided by 1000)")
 
 
 def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | str | os.PathLike[str],
@@ -463,7 +481,7 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     threads : int, optional
         Threads for the batches.
     max_nfev : int
-        Iteration budget of each local fit.
+        Iteration budget of each local fit (an integer >= 1).
     bounds : mapping of str to (low, high), optional
         Per key; default the start value ×/÷ 10. A bound must not contain 0.
     noise : mapping of str to float, optional
@@ -485,7 +503,8 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     Raises
     ------
     ScenarioError
-        Missing column, NaN, a non-uniform time base, too few samples, an unknown key, bad
+        Missing column, NaN, a non-uniform time base, too few or too many samples (more than
+        1e6 rows, or a replay of more than 5e7 steps), an unknown key, a bad ``max_nfev``, bad
         bounds or noise.
 
     Examples
@@ -510,6 +529,8 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
     if sc.model not in ("servo", "network"):
         raise ScenarioError(sc.source, "model", sc.model, "fitting replays a servo plant (model = \"servo\") "
                             "or a network (model = \"network\")")
+    if isinstance(max_nfev, bool) or not isinstance(max_nfev, int) or max_nfev < 1:
+        raise ScenarioError("fit", "max_nfev", max_nfev, "must be an integer >= 1 (the least-squares evaluations)")
     if not (isinstance(starts, int) and starts >= 1):
         raise ScenarioError("--starts", "starts", starts, "must be an integer >= 1")
     if global_points is not None and not (isinstance(global_points, int) and global_points >= 0):
@@ -518,10 +539,12 @@ def fit(data: str | os.PathLike[str] | Mapping[str, Any], scenario: Scenario | s
         cols, src = load_data(data, every=True)
         p0 = _check_network_keys(sc, list(keys))
         t, channels, run = _network_replay(sc, cols, src, len(p0))
+        _check_replay(sc, t, src)
     else:
         cols, src = load_data(data)
         p0 = _check_keys(sc, list(keys))
         t, u, channels = _check_data(cols, src, len(p0), sc.get("plant.cylinder") == "two-chamber")
+        _check_replay(sc, t, src)
         # the start is the scenario's x0: a noisy first sample would bias the whole fit
         run = replay_scenario(sc, t, u)
     box = _bounds_of(p0, bounds)

@@ -89,8 +89,10 @@ def core_num(key: str, front: Mapping[str, float] | None = None) -> Num:
     key, the tighter of the core's two (the core checks the plant's and the model's apart)."""
     _, default, lower, inclusive, upper, kind = CORE_SCHEMA[key]
     integer = kind == "int"
-    if integer and math.isfinite(upper):  # a small closed range reads as its choices
-        return Num(int(default), integer=True, choices=tuple(range(int(lower), int(upper) + 1)))
+    if integer and math.isfinite(upper):
+        if upper - lower <= 2:  # a small closed range reads as its choices
+            return Num(int(default), integer=True, choices=tuple(range(int(lower), int(upper) + 1)))
+        return Num(int(default), integer=True, ge=lower, le=upper)
     other = _pair(key)
     if other is not None:
         lo2, inc2 = _core_lower(other)
@@ -303,7 +305,10 @@ class ServoModel(Model):
     def resolve(self, raw: Mapping[str, Any], source: str) -> dict[str, Any]:
         resolved = _resolve_servo(dict(raw), source)
         _check_times(resolved, source)
-        msg = validate_servo(*to_core(resolved))
+        try:
+            msg = validate_servo(*to_core(resolved))
+        except ValueError as e:  # a value the core refuses that the schema let through
+            raise ScenarioError(source, "", "", str(e)) from None
         if msg:
             raise ScenarioError(source, "", "", msg)
         return resolved
