@@ -17,7 +17,7 @@ API = [
     "ehpy.linearize", "ehpy.frequency_response", "ehpy.fit",
     "ehpy.Result", "ehpy.Result.status_text", "ehpy.Result.save", "ehpy.Result.to_pandas",
     "ehpy.Result.to_xarray", "ehpy.BatchResult", "ehpy.BatchResult.status", "ehpy.BatchResult.to_pandas",
-    "ehpy.BatchResult.to_xarray", "ehpy.ScenarioError",
+    "ehpy.BatchResult.to_xarray", "ehpy.ScenarioError", "ehpy.build_info",
 ]
 CONF = Path(__file__).resolve().parents[1] / "docs" / "conf.py"
 

@@ -32,6 +32,14 @@ def test_every_cited_figure_exists(reproduced):
     assert not list(reproduced.parent.glob(".ehpy-reproduce-*")), "temporary folder left behind"
 
 
+def test_report_and_numbers_name_the_build(reproduced):
+    info = ehpy.build_info()
+    header = (reproduced / "report.md").read_text().splitlines()[:4]
+    assert any(ln.startswith("Produced by ehpy ") and f"commit {info['commit']}" in ln
+               and f"SIMD path {info['simd_path']}" in ln for ln in header), header
+    assert json.loads((reproduced / "numbers.json").read_text())["build"] == info
+
+
 def test_report_numbers_match_the_runs(reproduced):
     text = (reproduced / "report.md").read_text()
     nums = json.loads((reproduced / "numbers.json").read_text())

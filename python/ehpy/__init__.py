@@ -17,6 +17,7 @@ from .analysis import frequency, linear
 from .analysis.fit import fit
 from .analysis.frequency import frequency_response
 from .analysis.linear import linearize
+from .build import build_info
 from .errors import ScenarioError
 from .result import Result
 from .scenario import Scenario
@@ -28,6 +29,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "__version__",
+    "build_info",
     "fit",
     "frequency_response",
     "linearize",

@@ -18,6 +18,7 @@ __all__ = [
     "STATUS",
     "ServoStepper",
     "__version__",
+    "build_info",
     "circuit_guidance",
     "circuit_metric_names",
     "servo_guidance",
@@ -43,6 +44,8 @@ LANES: int
 STATUS: list[tuple[str, int, str, str]]
 
 def status_text(model: str, code: int) -> str: ...
+# version, commit, target_arch, target_features (list), simd_path ("avx512" | "avx2" | "portable")
+def build_info() -> dict[str, Any]: ...
 # (key, default, lower, lower_inclusive, upper, kind "float" | "int")
 def servo_schema() -> list[tuple[str, float, float, bool, float, str]]: ...
 

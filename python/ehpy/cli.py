@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 from pathlib import Path
+from typing import Any
 
 from ._toml import parse_value as _parse_value
 from .errors import ScenarioError
@@ -269,7 +270,7 @@ def _lab_sampled_lines(sc) -> list[str]:  # type: ignore[no-untyped-def]
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ehpy", description="Electro-hydraulic servo and circuit simulation.")
-    p.add_argument("--version", action="version", version=_version())
+    p.add_argument("--version", action=_Version, help="print the version, commit and SIMD path, and exit")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("simulate", help="run one scenario and print its metrics")
@@ -337,9 +338,17 @@ def _unavailable(name: str, missing: str):  # type: ignore[no-untyped-def]
     return run
 
 
-def _version() -> str:
-    from . import __version__
-    return f"ehpy {__version__}"
+class _Version(argparse.Action):
+    """`--version`: the line of ehpy.build.describe(), unwrapped (argparse's own action wraps it)."""
+
+    def __init__(self, option_strings: Any, dest: str = argparse.SUPPRESS, default: Any = argparse.SUPPRESS,
+                 help: str | None = None) -> None:
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser: Any, namespace: Any, values: Any, option_string: Any = None) -> None:
+        from .build import describe
+        print(describe())
+        parser.exit()
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]

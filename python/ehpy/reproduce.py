@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from . import analysis
+from .build import build_info, describe
 from .result import Result
 from .scenario import Scenario
 from .simulate import simulate
@@ -90,6 +91,7 @@ def build_report(R: dict[str, Result], S: dict[str, Scenario], figs: dict[str, s
     L: list[str] = []
     w = L.append
     w("# ehpy reproduce: backstepping with disturbance observers on an electro-hydraulic servo\n")
+    w(f"Produced by {describe(numbers['build'])}.\n")
     w("Every number below comes from the runs of this command (the same numbers are in `numbers.json`). "
       f"Tracking metrics are over t >= {T_SKIP} s (after the start-up transient), rk4 at dt = 1e-5 s.\n")
     w("## The paper's claim: tracking with and without the disturbance observer\n")
@@ -247,6 +249,7 @@ def reproduce(out: str | os.PathLike[str] = "ehpy-results", progress: bool = Tru
         "pump": pump,
         "pump_p1_min": float(R["pump_dob12"]["ps"].min()),
         "pump_x3_max": float(np.abs(R["pump_dob12"]["x3"]).max()),
+        "build": build_info(),
     }
     tmp = Path(tempfile.mkdtemp(prefix=".ehpy-reproduce-", dir=out.parent if out.parent.exists() else None))
     try:

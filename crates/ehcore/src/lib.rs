@@ -9,7 +9,7 @@
 //! - [`closed_loop`]: the servo loop: state layout, right-hand side, stepping, compiled variants;
 //! - [`batch`]: many runs from one base configuration (servo and circuit);
 //! - [`common`]: tables, seeded noise, reference and disturbance signals;
-//! - [`lanes`]: `V<L>`, L runs in lock-step;
+//! - [`lanes`]: `V<L>`, L runs in lock-step; [`cpu`]: which compiled loop this CPU runs;
 //! - [`config`], [`metrics`], [`status`]: the servo's keys, its metrics and every run outcome.
 
 pub mod batch;
@@ -17,6 +17,7 @@ pub mod closed_loop;
 pub mod common;
 pub mod config;
 pub mod control;
+pub mod cpu;
 pub mod lanes;
 pub mod metrics;
 pub mod model;

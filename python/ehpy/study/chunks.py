@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import re
 import signal
 import threading
@@ -14,6 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..build import build_info
 from ..law import LAW_ERROR, LAW_MARKER, LawError, load_law
 from ..result import atomic_write
 from ..scenario import Scenario
@@ -75,7 +77,8 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
             for s in signals:
                 v = model.signal(b.trajectories, s)
                 traj.setdefault(s, np.empty((len(scenarios), m, len(t))))[c] = v
-    return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons}
+    # what ran this chunk (a Dask worker's CPU may differ from the client's); not in the hash
+    return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons, "build": build_info()}
 
 
 def _refuse(error: LawError, t: float, meas: Any, ref: Any, state: Any) -> Any:
@@ -122,6 +125,24 @@ def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.nd
     return df
 
 
+def _build_name(a: int, b: int) -> str:
+    return f"build-{a:09d}-{b:09d}.json"
+
+
+def chunk_builds(chunks: Path, done: Sequence[tuple[int, int]]) -> list[dict[str, Any]]:
+    """The builds that ran the chunks ``done``: each distinct ``build_info()`` with its chunks'
+    sample ranges; a chunk written before builds were recorded counts under ``{}``."""
+    groups: dict[str, dict[str, Any]] = {}
+    for a, b in done:
+        try:
+            info = json.loads((chunks / _build_name(a, b)).read_text())
+        except (OSError, ValueError):
+            info = {}
+        key = json.dumps(info, sort_keys=True)
+        groups.setdefault(key, {"build": info, "chunks": []})["chunks"].append([a, b])
+    return list(groups.values())
+
+
 def _write_npz(path: Path, arrays: Mapping[str, Any]) -> None:
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
@@ -160,6 +181,9 @@ def _write_chunk_files(spec: StudySpec, chunks: Path, res: Mapping[str, Any], va
         for s, a in res["traj"].items():
             arrays[s] = a.transpose(1, 0, 2).reshape(m * len(spec.controllers), -1)
         _write_npz(chunks / _chunk_name(first, first + m, "npz"), arrays)
+    if res.get("build") is not None:  # before the rows, whose file marks the chunk done
+        text = json.dumps(res["build"], sort_keys=True)
+        atomic_write(chunks / _build_name(first, first + m), lambda tmp: Path(tmp).write_text(text))
     df = _chunk_frame(spec, first, values, res["metrics"], res.get("reasons"))
     atomic_write(chunks / _chunk_name(first, first + m, "parquet"), lambda tmp: df.to_parquet(tmp, index=False))
 

@@ -31,10 +31,14 @@ def _write_manifest(path: Path, data: Mapping[str, Any]) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
-def _manifest(spec: StudySpec, digest: str, chunk: int, complete: bool) -> dict[str, Any]:
-    return {"format": FORMAT, "hash": digest, "source": spec.source, "name": spec.name, "n": spec.n,
-            "controllers": spec.controllers, "runs": spec.n_runs, "chunk_size": chunk, "complete": complete,
-            "study": spec.identity()}
+def _manifest(spec: StudySpec, digest: str, chunk: int, complete: bool,
+              builds: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    m = {"format": FORMAT, "hash": digest, "source": spec.source, "name": spec.name, "n": spec.n,
+         "controllers": spec.controllers, "runs": spec.n_runs, "chunk_size": chunk, "complete": complete,
+         "study": spec.identity()}
+    if builds is not None:  # what ran each chunk: a record, outside the hash and the identity
+        m["builds"] = builds
+    return m
 
 
 @dataclass

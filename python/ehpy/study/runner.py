@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import ScenarioError
 from ..result import atomic_write
-from .chunks import DEFAULT_CHUNK, _combine, _done_ranges, _pending, _write_chunk, _write_npz
+from .chunks import DEFAULT_CHUNK, _combine, _done_ranges, _pending, _write_chunk, _write_npz, chunk_builds
 from .executors import DaskExecutor, LocalExecutor, _get_client, executor
 from .lock import check_out_dir, study_lock
 from .resume import StudyPaths, _manifest, _read_manifest, _write_manifest, default_out
@@ -161,7 +161,8 @@ def _run(spec: StudySpec, paths: StudyPaths, chunks: Path, values: np.ndarray, d
         finally:
             bar.close()
         df = _combine(spec, chunks, paths)
-        _write_manifest(paths.manifest, _manifest(spec, digest, chunk, complete=True))
+        builds = chunk_builds(chunks, _done_ranges(chunks, spec.n, spec.keep))
+        _write_manifest(paths.manifest, _manifest(spec, digest, chunk, complete=True, builds=builds))
         shutil.rmtree(chunks, ignore_errors=True)
     else:
         import pandas as pd

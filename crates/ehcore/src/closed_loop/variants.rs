@@ -3,6 +3,7 @@
 
 use super::layout::ix;
 use super::{Group, Outcome};
+use crate::cpu::{simd_path, SimdPath};
 use crate::config::{
     ControllerKind, Cylinder, Disturbance, RefKind, ServoConfig, Structure, SupplyModel,
 };
@@ -225,19 +226,15 @@ impl<const L: usize> Group<L> {
         metrics: &mut [f64],
         cancel: &AtomicBool,
     ) -> [Outcome; L] {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let fma = std::is_x86_feature_detected!("fma");
-            if L >= 8 && fma && std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
-                return unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) };
-            }
-            if fma && std::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 and FMA, checked just above.
-                return unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) };
-            }
+        match simd_path(L) {
+            // SAFETY: `simd_path` gives Avx512 only on a CPU with AVX-512F and FMA
+            #[cfg(target_arch = "x86_64")]
+            SimdPath::Avx512 => unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) },
+            // SAFETY: `simd_path` gives Avx2 only on a CPU with AVX2 and FMA
+            #[cfg(target_arch = "x86_64")]
+            SimdPath::Avx2 => unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) },
+            _ => self.run_inner::<FAST>(runs, traj, metrics, cancel),
         }
-        self.run_inner::<FAST>(runs, traj, metrics, cancel)
     }
 
     simd_variant!(
