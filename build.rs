@@ -6,7 +6,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn git(dir: &Path, args: &[&str]) -> Option<String> {
-    let out = Command::new("git").arg("-C").arg(dir).args(args).output().ok()?;
+    let out = Command::new("git")
+        .arg("-C")
+        .arg(dir)
+        .args(args)
+        .output()
+        .ok()?;
     if !out.status.success() {
         return None;
     }
@@ -31,7 +36,10 @@ fn main() {
             let mut watch = vec!["HEAD".to_string(), "packed-refs".to_string()];
             watch.extend(git(&dir, &["symbolic-ref", "-q", "HEAD"]));
             for w in watch {
-                if let Some(p) = git(&dir, &["rev-parse", "--path-format=absolute", "--git-path", &w]) {
+                if let Some(p) = git(
+                    &dir,
+                    &["rev-parse", "--path-format=absolute", "--git-path", &w],
+                ) {
                     if Path::new(&p).exists() {
                         println!("cargo:rerun-if-changed={p}");
                     }

@@ -1,5 +1,6 @@
 """Monte-Carlo studies: identical numbers for any thread count, chunking and cluster; Ctrl-C and resume."""
 
+import json
 import os
 import signal
 import subprocess
@@ -7,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import ehpy
 import numpy as np
 import pandas as pd
 import pytest
@@ -73,6 +75,10 @@ def test_dask_cluster_gives_the_local_table(tmp_path):
         by_address = run(d, tmp_path / "address", client=cluster.scheduler_address, chunk_size=8)
         threads = client.run(lambda dask_worker: dask_worker.state.nthreads)
     assert set(threads.values()) == {1}
+    # each chunk records the build of the worker that ran it (the same install here)
+    builds = json.loads((tmp_path / "client" / "study.json").read_text())["builds"]
+    assert [b["build"] for b in builds] == [ehpy.build_info()]
+    assert sorted(map(tuple, builds[0]["chunks"])) == [(0, 8), (8, 16), (16, 24)]
     pd.testing.assert_frame_equal(remote.metrics, local.metrics, check_exact=True)
     pd.testing.assert_frame_equal(by_address.metrics, local.metrics, check_exact=True)
     assert remote.summary == local.summary

@@ -125,18 +125,19 @@ def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.nd
     return df
 
 
-def _build_name(a: int, b: int) -> str:
-    return f"build-{a:09d}-{b:09d}.json"
+BUILD_KEY = b"ehpy_build"  # a chunk's schema metadata: the build_info() of what ran it
 
 
 def chunk_builds(chunks: Path, done: Sequence[tuple[int, int]]) -> list[dict[str, Any]]:
     """The builds that ran the chunks ``done``: each distinct ``build_info()`` with its chunks'
     sample ranges; a chunk written before builds were recorded counts under ``{}``."""
+    import pyarrow.parquet as pq
     groups: dict[str, dict[str, Any]] = {}
     for a, b in done:
+        meta = pq.read_schema(chunks / _chunk_name(a, b, "parquet")).metadata or {}
         try:
-            info = json.loads((chunks / _build_name(a, b)).read_text())
-        except (OSError, ValueError):
+            info = json.loads(meta[BUILD_KEY])
+        except (KeyError, ValueError):
             info = {}
         key = json.dumps(info, sort_keys=True)
         groups.setdefault(key, {"build": info, "chunks": []})["chunks"].append([a, b])
@@ -181,11 +182,21 @@ def _write_chunk_files(spec: StudySpec, chunks: Path, res: Mapping[str, Any], va
         for s, a in res["traj"].items():
             arrays[s] = a.transpose(1, 0, 2).reshape(m * len(spec.controllers), -1)
         _write_npz(chunks / _chunk_name(first, first + m, "npz"), arrays)
-    if res.get("build") is not None:  # before the rows, whose file marks the chunk done
-        text = json.dumps(res["build"], sort_keys=True)
-        atomic_write(chunks / _build_name(first, first + m), lambda tmp: Path(tmp).write_text(text))
     df = _chunk_frame(spec, first, values, res["metrics"], res.get("reasons"))
-    atomic_write(chunks / _chunk_name(first, first + m, "parquet"), lambda tmp: df.to_parquet(tmp, index=False))
+    atomic_write(chunks / _chunk_name(first, first + m, "parquet"),
+                 lambda tmp: _write_rows(tmp, df, res.get("build")))
+
+
+def _write_rows(path: str, df: Any, build: Mapping[str, Any] | None) -> None:
+    """A chunk's rows, with the build that ran them in the file's metadata (one file, so a
+    chunk and its record land together)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if build is not None:
+        meta = {**(table.schema.metadata or {}), BUILD_KEY: json.dumps(dict(build), sort_keys=True).encode()}
+        table = table.replace_schema_metadata(meta)
+    pq.write_table(table, path)
 
 
 def _done_ranges(chunks: Path, n: int, keep: str) -> list[tuple[int, int]]:

@@ -11,9 +11,10 @@ use super::layout::{ix, NX, X};
 use super::run::{Loop, Parts, Point, Sample};
 use super::{Group, Outcome};
 use crate::config::{ControllerKind, Cylinder, ServoConfig};
-use crate::cpu::{simd_path, SimdPath};
 use crate::control::law::Ctl;
 use crate::control::{dob, levant};
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::{simd_path, SimdPath};
 use crate::lanes::V;
 use crate::model::{cylinder, valve};
 
@@ -175,15 +176,15 @@ impl<const L: usize> External<L> {
     /// plant integrates to the next sample (or t_end). Returns true when the run has ended.
     /// Compiled for the CPU's vector features as `Group::run` is, with the same numbers.
     pub fn advance(&mut self, u: V<L>) -> bool {
+        #[cfg(target_arch = "x86_64")]
         match simd_path(L) {
             // SAFETY: `simd_path` gives Avx512 only on a CPU with AVX-512F and FMA
-            #[cfg(target_arch = "x86_64")]
-            SimdPath::Avx512 => unsafe { self.advance_avx512(u) },
+            SimdPath::Avx512 => return unsafe { self.advance_avx512(u) },
             // SAFETY: `simd_path` gives Avx2 only on a CPU with AVX2 and FMA
-            #[cfg(target_arch = "x86_64")]
-            SimdPath::Avx2 => unsafe { self.advance_avx2(u) },
-            _ => self.advance_inner(u),
+            SimdPath::Avx2 => return unsafe { self.advance_avx2(u) },
+            SimdPath::Portable => {}
         }
+        self.advance_inner(u)
     }
 
     #[cfg(target_arch = "x86_64")]

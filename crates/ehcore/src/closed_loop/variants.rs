@@ -3,10 +3,11 @@
 
 use super::layout::ix;
 use super::{Group, Outcome};
-use crate::cpu::{simd_path, SimdPath};
 use crate::config::{
     ControllerKind, Cylinder, Disturbance, RefKind, ServoConfig, Structure, SupplyModel,
 };
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::{simd_path, SimdPath};
 use std::sync::atomic::AtomicBool;
 
 /// The structural choices the step loop branches on. `Flags::FAST` is the paper's structure
@@ -226,15 +227,17 @@ impl<const L: usize> Group<L> {
         metrics: &mut [f64],
         cancel: &AtomicBool,
     ) -> [Outcome; L] {
+        #[cfg(target_arch = "x86_64")]
         match simd_path(L) {
             // SAFETY: `simd_path` gives Avx512 only on a CPU with AVX-512F and FMA
-            #[cfg(target_arch = "x86_64")]
-            SimdPath::Avx512 => unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) },
+            SimdPath::Avx512 => {
+                return unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) }
+            }
             // SAFETY: `simd_path` gives Avx2 only on a CPU with AVX2 and FMA
-            #[cfg(target_arch = "x86_64")]
-            SimdPath::Avx2 => unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) },
-            _ => self.run_inner::<FAST>(runs, traj, metrics, cancel),
+            SimdPath::Avx2 => return unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) },
+            SimdPath::Portable => {}
         }
+        self.run_inner::<FAST>(runs, traj, metrics, cancel)
     }
 
     simd_variant!(
