@@ -19,21 +19,22 @@ import os
 import subprocess
 import sys
 
-# one batch of N runs on one thread, best of `reps` calls; run in each install's interpreter
+# one batch of N runs on one thread, best of `reps` calls; run in each install's interpreter.
+# CPU time, not wall time: on one thread it is the batch's own time, and steadier on a loaded machine
 CHILD = r"""
 import json, sys, time
 import numpy as np
 import ehpy
 name, n, t_end, reps = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
-sc = ehpy.Scenario.builtin(name).replace(**{"sim.t_end": t_end})
+sc = ehpy.Scenario.builtin(name).replace(**{"sim.t_end": t_end, "sim.t_skip": t_end / 2})
 m = sc.get("plant.m")
 over = {"plant.m": np.linspace(0.9 * m, 1.1 * m, n)}
 ehpy.simulate_batch(sc, over, keep="metrics", threads=1)  # warm
 best = float("inf")
 for _ in range(reps):
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     b = ehpy.simulate_batch(sc, over, keep="metrics", threads=1)
-    best = min(best, time.perf_counter() - t0)
+    best = min(best, time.process_time() - t0)
 steps = round(t_end / sc.get("sim.dt"))
 print(json.dumps({"ns_per_run_step": best / (n * steps) * 1e9, "build": ehpy.build_info(),
                   "file": ehpy.__file__, "rmse_e": float(np.sum(b.metrics["rmse_e"]))}))
@@ -48,6 +49,8 @@ def _time(python: str, path: str | None, case: tuple[str, int, float], reps: int
     if path:
         env["PYTHONPATH"] = os.path.abspath(path)
     name, n, t_end = case
+    if os.sep in python:
+        python = os.path.abspath(python)
     p = subprocess.run([python, "-c", CHILD, name, str(n), str(t_end), str(reps)], capture_output=True,
                        text=True, env=env, cwd=os.path.dirname(os.path.abspath(__file__)), check=False)
     if p.returncode != 0:
