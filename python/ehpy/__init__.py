@@ -18,6 +18,7 @@ from .analysis.convergence import convergence
 from .analysis.fit import fit
 from .analysis.frequency import frequency_response
 from .analysis.linear import linearize, loop_gain, margins
+from .build import build_info
 from .errors import ScenarioError
 from .network import Network
 from .result import Result
@@ -31,6 +32,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "__version__",
+    "build_info",
     "convergence",
     "fit",
     "frequency_response",

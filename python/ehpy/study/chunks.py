@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import re
 import signal
 import threading
@@ -16,6 +17,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..guidance import StepSizeWarning
+from ..build import build_info
 from ..law import LAW_ERROR, LAW_MARKER, LawError, load_law
 from ..result import atomic_write
 from ..scenario import Scenario
@@ -85,7 +87,9 @@ def run_chunk(scenarios: Sequence[str], keys: Sequence[str], values: np.ndarray,
             for s in signals:
                 v = model.signal(b.trajectories, s)
                 traj.setdefault(s, np.empty((len(scenarios), m, len(t))))[c] = v
-    return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons, "step": step}
+    # what ran this chunk (a Dask worker's CPU may differ from the client's); not in the hash
+    return {"first": first, "metrics": metrics, "t": t, "traj": traj, "reasons": reasons, "step": step,
+            "build": build_info()}
 
 
 def _refuse(error: LawError, t: float, meas: Any, ref: Any, state: Any) -> Any:
@@ -134,6 +138,25 @@ def _chunk_frame(spec: StudySpec, first: int, values: np.ndarray, metrics: np.nd
     return df
 
 
+BUILD_KEY = b"ehpy_build"  # a chunk's schema metadata: the build_info() of what ran it
+
+
+def chunk_builds(chunks: Path, done: Sequence[tuple[int, int]]) -> list[dict[str, Any]]:
+    """The builds that ran the chunks ``done``: each distinct ``build_info()`` with its chunks'
+    sample ranges; a chunk written before builds were recorded counts under ``{}``."""
+    import pyarrow.parquet as pq
+    groups: dict[str, dict[str, Any]] = {}
+    for a, b in done:
+        meta = pq.read_schema(chunks / _chunk_name(a, b, "parquet")).metadata or {}
+        try:
+            info = json.loads(meta[BUILD_KEY])
+        except (KeyError, ValueError):
+            info = {}
+        key = json.dumps(info, sort_keys=True)
+        groups.setdefault(key, {"build": info, "chunks": []})["chunks"].append([a, b])
+    return list(groups.values())
+
+
 def _write_npz(path: Path, arrays: Mapping[str, Any]) -> None:
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
@@ -173,7 +196,20 @@ def _write_chunk_files(spec: StudySpec, chunks: Path, res: Mapping[str, Any], va
             arrays[s] = a.transpose(1, 0, 2).reshape(m * len(spec.controllers), -1)
         _write_npz(chunks / _chunk_name(first, first + m, "npz"), arrays)
     df = _chunk_frame(spec, first, values, res["metrics"], res.get("reasons"), res.get("step"))
-    atomic_write(chunks / _chunk_name(first, first + m, "parquet"), lambda tmp: df.to_parquet(tmp, index=False))
+    atomic_write(chunks / _chunk_name(first, first + m, "parquet"),
+                 lambda tmp: _write_rows(tmp, df, res.get("build")))
+
+
+def _write_rows(path: str, df: Any, build: Mapping[str, Any] | None) -> None:
+    """A chunk's rows, with the build that ran them in the file's metadata (one file, so a
+    chunk and its record land together)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if build is not None:
+        meta = {**(table.schema.metadata or {}), BUILD_KEY: json.dumps(dict(build), sort_keys=True).encode()}
+        table = table.replace_schema_metadata(meta)
+    pq.write_table(table, path)
 
 
 def _done_ranges(chunks: Path, n: int, keep: str) -> list[tuple[int, int]]:

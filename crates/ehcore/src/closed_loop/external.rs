@@ -13,6 +13,8 @@ use super::{Group, Outcome};
 use crate::config::{ControllerKind, Cylinder, ServoConfig};
 use crate::control::law::Ctl;
 use crate::control::{dob, levant};
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::{simd_path, SimdPath};
 use crate::lanes::V;
 use crate::model::{cylinder, valve};
 use crate::status::Status;
@@ -176,16 +178,12 @@ impl<const L: usize> External<L> {
     /// Compiled for the CPU's vector features as `Group::run` is, with the same numbers.
     pub fn advance(&mut self, u: V<L>) -> bool {
         #[cfg(target_arch = "x86_64")]
-        {
-            let fma = std::is_x86_feature_detected!("fma");
-            if L >= 8 && fma && std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
-                return unsafe { self.advance_avx512(u) };
-            }
-            if fma && std::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 and FMA, checked just above.
-                return unsafe { self.advance_avx2(u) };
-            }
+        match simd_path(L) {
+            // SAFETY: `simd_path` gives Avx512 only on a CPU with AVX-512F and FMA
+            SimdPath::Avx512 => return unsafe { self.advance_avx512(u) },
+            // SAFETY: `simd_path` gives Avx2 only on a CPU with AVX2 and FMA
+            SimdPath::Avx2 => return unsafe { self.advance_avx2(u) },
+            SimdPath::Portable => {}
         }
         self.advance_inner(u)
     }

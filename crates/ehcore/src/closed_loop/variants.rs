@@ -6,6 +6,8 @@ use super::{Group, Outcome};
 use crate::config::{
     ControllerKind, Cylinder, Disturbance, RefKind, ServoConfig, Structure, SupplyModel,
 };
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::{simd_path, SimdPath};
 use std::sync::atomic::AtomicBool;
 
 /// The structural choices the step loop branches on. `Flags::FAST` is the paper's structure
@@ -226,16 +228,14 @@ impl<const L: usize> Group<L> {
         cancel: &AtomicBool,
     ) -> [Outcome; L] {
         #[cfg(target_arch = "x86_64")]
-        {
-            let fma = std::is_x86_feature_detected!("fma");
-            if L >= 8 && fma && std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
-                return unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) };
+        match simd_path(L) {
+            // SAFETY: `simd_path` gives Avx512 only on a CPU with AVX-512F and FMA
+            SimdPath::Avx512 => {
+                return unsafe { self.run_avx512::<FAST>(runs, traj, metrics, cancel) }
             }
-            if fma && std::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 and FMA, checked just above.
-                return unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) };
-            }
+            // SAFETY: `simd_path` gives Avx2 only on a CPU with AVX2 and FMA
+            SimdPath::Avx2 => return unsafe { self.run_avx2::<FAST>(runs, traj, metrics, cancel) },
+            SimdPath::Portable => {}
         }
         self.run_inner::<FAST>(runs, traj, metrics, cancel)
     }
