@@ -183,6 +183,36 @@ pub fn orifice<const L: usize>(k: V<L>, dp: V<L>, p_lam: V<L>) -> (V<L>, V<L>) {
     )
 }
 
+/// A poppet's opening area_max·clamp((Δp − p_crack)/(p_full − p_crack), 0, 1) and its slope by
+/// Δp (0 outside the band): the relief and check valves' law.
+#[inline(always)]
+pub fn poppet<const L: usize>(
+    dp: V<L>,
+    p_crack: V<L>,
+    p_full: V<L>,
+    area_max: V<L>,
+) -> (V<L>, V<L>) {
+    let z = V::splat(0.0);
+    let gain = area_max / (p_full - p_crack);
+    let over = dp - p_crack;
+    let area = (over * gain).max(z).min(area_max);
+    let slope = V::select_pos(over, V::select_pos(p_full - dp, gain, z), z);
+    (area, slope)
+}
+
+/// An orifice whose area depends on its own pressure drop (a poppet): q = orifice(area(Δp), Δp)
+/// and the whole dq/dΔp, the opening's part included (`k_area` = cd·sqrt(2/ρ)).
+#[inline(always)]
+pub fn poppet_flow<const L: usize>(
+    k_area: V<L>,
+    dp: V<L>,
+    area: V<L>,
+    darea: V<L>,
+) -> (V<L>, V<L>) {
+    let (q, dq) = orifice(k_area * area, dp, V::splat(0.0));
+    (q, dq + k_area * darea * dp.ssqrt())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

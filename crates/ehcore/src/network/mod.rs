@@ -107,6 +107,8 @@ pub enum Role {
 enum Keep {
     Positive,
     Finite,
+    /// the value itself (a line's segment count)
+    Equal,
 }
 
 /// A compiled network.
@@ -200,7 +202,12 @@ impl Network {
         let mut keys = Vec::new();
         let mut fixed_keys = Vec::new();
         for (i, nd) in plan.nodes.iter().enumerate() {
-            for (j, (what, v)) in [("volume", nd.volume), ("p0", nd.p0), ("beta_e", nd.beta_e)]
+            // a fixed node starts at its pressure (what a line's inner nodes start from)
+            let p0 = match (&nd.kind, &nd.pressure) {
+                (NodeKind::Fixed, Some(sig)) => sig.at(0.0, false),
+                _ => nd.p0,
+            };
+            for (j, (what, v)) in [("volume", nd.volume), ("p0", p0), ("beta_e", nd.beta_e)]
                 .into_iter()
                 .enumerate()
             {
@@ -457,6 +464,7 @@ impl Network {
                 let k = match *p {
                     "tau" | "wn" | "valve_tau" | "g" | "c_leak" | "cil" | "cel" => Keep::Positive,
                     "x_min" | "x_max" => Keep::Finite,
+                    "segments" => Keep::Equal,
                     _ => continue,
                 };
                 keep.push((r.k + j, k, format!("network.{}.{p}", r.spec.name)));
@@ -467,9 +475,13 @@ impl Network {
         }
         // classify the nodes
         let mut has_cap = vec![false; nn];
+        let mut vanishing = vec![false; nn];
         for info in &infos {
             for &n in &info.cap_nodes {
                 has_cap[n] = true;
+            }
+            for &n in &info.vanishing {
+                vanishing[n] = true;
             }
         }
         let mut roles = Vec::with_capacity(nn);
@@ -485,6 +497,11 @@ impl Network {
                 Role::Fixed(snap(sig, &format!("node.{}.pressure", nd.name))?)
             } else if eliminated[n] {
                 Role::Eliminated
+            } else if vanishing[n] && !has_cap[n] && nd.volume <= 0.0 {
+                return err_key(format!(
+                    "node.{}.volume = {}: an accumulator's compliance vanishes below its precharge, so node {} needs a volume > 0 of its own",
+                    nd.name, nd.volume, nd.name
+                ));
             } else if nd.volume > 0.0 || has_cap[n] {
                 let s = states.len();
                 states.push(format!("p_{}", nd.name));
@@ -660,6 +677,7 @@ impl Network {
             let same = match k {
                 Keep::Positive => (v > 0.0) == (b > 0.0),
                 Keep::Finite => v.is_finite() == b.is_finite(),
+                Keep::Equal => v == b,
             };
             if !same {
                 return err_key(format!(
@@ -667,6 +685,7 @@ impl Network {
                     match k {
                         Keep::Positive => "zero",
                         Keep::Finite => "finite",
+                        Keep::Equal => "this value",
                     }
                 ));
             }

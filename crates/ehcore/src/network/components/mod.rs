@@ -7,14 +7,21 @@
 use super::plan::Signal;
 use super::{Comp, GROUND};
 
+mod accumulator;
 mod branch;
+mod check_valve;
+mod compensated_pump;
 mod cylinder;
 mod flow_source;
+mod inertia;
 mod laminar;
+mod line;
 mod lpa;
 mod mass;
+mod motor;
 mod orifice;
 mod pump;
+mod relief_valve;
 mod rod;
 mod servo_valve;
 mod spring_piston;
@@ -33,6 +40,13 @@ pub const REGISTRY: &[Def] = &[
     spring_piston::DEF,
     mass::DEF,
     rod::DEF,
+    relief_valve::DEF,
+    check_valve::DEF,
+    accumulator::DEF,
+    motor::DEF,
+    inertia::DEF,
+    compensated_pump::DEF,
+    line::DEF,
 ];
 
 /// A component type.
@@ -54,6 +68,9 @@ pub struct Def {
 pub struct Info {
     /// hydraulic nodes it brings volume or compliance to (they are then not algebraic)
     pub cap_nodes: Vec<usize>,
+    /// hydraulic nodes it brings a compliance that can vanish (an accumulator below its
+    /// precharge): they need a volume of their own
+    pub vanishing: Vec<usize>,
     /// pairs of nodes (or a node and [`GROUND`]) a flow joins that depends on their pressures:
     /// an algebraic node needs a path of them to a node whose pressure is known
     pub links: Vec<(usize, usize)>,
