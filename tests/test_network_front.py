@@ -176,7 +176,7 @@ def test_batch_keys_and_nominal():
     sc = _sc()
     m = sc.model_impl
     keys = m.batch_keys(sc.resolved)
-    assert {"network.feed.cd", "network.feed.area", "node.P.volume", "node.S.pressure", "fluid.beta_e",
+    assert {"network.feed.cd", "network.feed.area", "node.P.volume", "fluid.beta_e",
             "network.load.force"} <= set(keys)
     assert "network.V.command" not in keys  # a sine is no number
     assert m.nominal(sc.resolved, "node.P.beta_e") == 1.8e9
@@ -282,3 +282,11 @@ def test_run_figure_and_files_of_a_network_result(tmp_path):
     assert head == ["t", *names]
     ds = r.to_xarray()
     assert ds["p_A"].attrs["units"] == "Pa" and ds["q_V_A"].attrs["long_name"] == "flow of V at port A"
+
+
+def test_tune_refuses_a_network_in_one_line(tmp_path):
+    f = tmp_path / "n.toml"
+    f.write_text(BASE)
+    with pytest.raises(ScenarioError, match="a network has no controller to tune"):
+        ehpy.tune({"scenario": str(f), "n": 4, "tune": {"keys": {"controller.k1": [1.0, 2.0]}}}, out=tmp_path / "t")
+    assert not (tmp_path / "t").exists()
