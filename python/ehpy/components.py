@@ -90,6 +90,22 @@ def _cylinder_check(v: Mapping[str, Any]) -> tuple[str, str] | None:
     return None
 
 
+def _band_check(v: Mapping[str, Any]) -> tuple[str, str] | None:
+    if not v["p_full"] > v["p_crack"]:
+        return "p_full", f"must be above p_crack = {v['p_crack']!r} (the poppet opens over [p_crack, p_full])"
+    return None
+
+
+# the most sections a line takes (more resolve no resonance a step can follow)
+MAX_SEGMENTS = 1000
+
+
+def _line_check(v: Mapping[str, Any]) -> tuple[str, str] | None:
+    if v["segments"] > MAX_SEGMENTS:
+        return "segments", f"must be an integer from 1 to {MAX_SEGMENTS}"
+    return None
+
+
 # the paper's values where one exists (the servo's defaults), else the circuit's
 _KV = P("m/V", "spool position per volt of command", 1.33e-5, ge=0)
 _CD = P("-", "discharge coefficient", 0.6, ge=0)
@@ -189,4 +205,67 @@ COMPONENTS: dict[str, Component] = {
          "l": P("m", "distance between the ends", 1.5, gt=0),
          "g": P("m/s²", "gravity", 9.81)},
         ("z_{name}", "z_dot_{name}", "theta_{name}", "theta_dot_{name}")),
+    "relief-valve": Component(
+        "a relief valve: a poppet opening over [p_crack, p_full] of pa − pb, q = orifice(area, pa − pb)",
+        {"a": Port(), "b": Port()},
+        {"p_crack": P("Pa", "pressure drop a − b at which it starts to open", 13e6),
+         "p_full": P("Pa", "pressure drop a − b at which it is fully open (above p_crack)", 14e6),
+         "area_max": P("m²", "fully open area", 2e-5, ge=0),
+         "cd": _CD,
+         "tau": P("s", "poppet lag: the area follows its static value at first order; 0: none", 0.0, ge=0)},
+        ("q_{name}",), _band_check, ("p_crack", "p_full")),
+    "check-valve": Component(
+        "a check valve: opens a → b only, over [p_crack, p_full] of pa − pb, plus a laminar leakage",
+        {"a": Port(), "b": Port()},
+        {"p_crack": P("Pa", "pressure drop a − b at which it starts to open", 5e4),
+         "p_full": P("Pa", "pressure drop a − b at which it is fully open (above p_crack)", 3e5),
+         "area_max": P("m²", "fully open area", 2e-5, ge=0),
+         "cd": _CD,
+         "g_leak": P("m³/(s·Pa)", "leakage conductance, both ways (0: a tight seat)", 0.0, ge=0)},
+        ("q_{name}",), _band_check, ("p_crack", "p_full")),
+    "accumulator": Component(
+        "a gas-charged accumulator: polytropic gas above the precharge, empty below (absolute: p + fluid.p_ref)",
+        {"p": Port(compliant=True)},
+        {"v0": P("m³", "total (gas) volume", 1e-3, gt=0),
+         "p_pre": P("Pa", "gas precharge pressure (as the node's, relative to fluid.p_ref)", 8.4e6),
+         "n": P("-", "polytropic exponent (1: isothermal, 1.4: adiabatic)", 1.4, ge=1)},
+        ("vf_{name}",)),
+    "motor": Component(
+        "a hydraulic motor: q = d·ω + c_leak·(pA − pB) from A to B, torque d·(pA − pB) on the shaft",
+        {"A": Port(), "B": Port(), "shaft": Port(ROTATION)},
+        {"d": P("m³/rad", "displacement", 1.6e-6, gt=0),
+         "c_leak": P("m³/(s·Pa)", "leakage coefficient (A to B)", 0.0, ge=0)},
+        ("q_{name}",)),
+    "inertia": Component(
+        "a rotating body on a rotational node: j·ω' = Στ + torque − b·ω − Fs(ω) (Stribeck friction)",
+        {"shaft": Port(ROTATION, carries=True)},
+        {"j": P("kg·m²", "moment of inertia", 0.05, gt=0),
+         "b": P("N·m·s/rad", "viscous friction", 0.01, ge=0),
+         "fc": P("N·m", "Coulomb friction torque", 0.0, ge=0),
+         "fs": P("N·m", "static (breakaway) friction torque", 0.0, ge=0),
+         "vs": P("rad/s", "Stribeck speed", 0.1, gt=0),
+         "v_eps": P("rad/s", "smoothing speed of the friction's sign, tanh(ω/v_eps)", 0.01, gt=0),
+         "theta0": P("rad", "initial angle", 0.0),
+         "omega0": P("rad/s", "initial speed", 0.0),
+         "torque": P("N·m", "external torque τ(t) (a load torque is negative)", 0.0, signal=True)}),
+    "compensated-pump": Component(
+        "a pressure-compensated pump: d = d_max·clamp((p_set − p_out)/p_band, 0, 1), q = d·speed − c_leak·Δp",
+        {"in": Port(), "out": Port()},
+        {"d_max": P("m³/rad", "full displacement", 1.6e-6, ge=0),
+         "speed": P("rad/s", "shaft speed", 157.0796, signal=True),
+         "p_set": P("Pa", "outlet pressure at which the displacement reaches zero", 12e6),
+         "p_band": P("Pa", "pressure band over which the displacement falls from d_max to 0", 5e5, gt=0),
+         "c_leak": P("m³/(s·Pa)", "leakage coefficient (out to in)", 0.0, ge=0),
+         "tau": P("s", "compensator lag: d follows its static value at first order; 0: none", 0.0, ge=0)},
+        ("q_{name}", "d_{name}"), source=lambda v: v["tau"] > 0 and v["c_leak"] == 0),
+    "line": Component(
+        "a line: laminar resistance r, inertance l and volume in `segments` sections (l/n·q' = Δp − r/n·q)",
+        {"a": Port(compliant=True), "b": Port(compliant=True)},
+        {"r": P("Pa·s/m³", "laminar resistance of the whole line (128·μ·L/(π·d⁴))", 8.1e8, ge=0),
+         "l": P("kg/m⁴", "inertance of the whole line (ρ·L/A)", 5.4e7, gt=0),
+         "volume": P("m³", "volume of the whole line (A·L): half to each end node with one section", 3.9e-4, gt=0),
+         "segments": P("-", "lumped sections n (n − 1 inner nodes of volume/n); fixed for a batch", 1, integer=True,
+                       ge=1),
+         "q0": P("m³/s", "initial flow a → b", 0.0)},
+        ("q_{name}",), _line_check, ("segments",)),
 }
