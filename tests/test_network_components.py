@@ -10,6 +10,7 @@ import ehpy
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from scipy.optimize import brentq, minimize_scalar
 
 RHO, BETA, P_REF = 850.0, 1.6e9, 1e5
 FLUID = f"[fluid]\nrho = {RHO}\nbeta_e = {BETA}\np_ref = {P_REF}\n"
@@ -83,28 +84,67 @@ n = 1.4
 """
 
 
-@pytest.mark.parametrize("tau", [0.0, 3e-3])
-def test_pump_relief_accumulator_against_scipy(tau):
-    r = _run(RELIEF_ACC.replace("TAU", repr(tau)))
-    vn, q_hi, q_lo = 2e-4, 4e-4, 1e-4
-
+def _relief_acc_rhs(tau: float, q_hi: float = 4e-4, q_lo: float = 1e-4):
     def f(t, x):
         p = x[0]
         q = q_hi if t < 0.1 else q_lo
         static = _poppet(p, 12e6, 13e6, 2e-5)
         area = static if tau == 0 else x[1]
         vf, dvf = _accumulator(p, 5e-5, 6e6, 1.4)
-        c = (vn + vf) / BETA + dvf
+        c = (2e-4 + vf) / BETA + dvf
         dp = (q - _orifice(0.62, area, p)) / c
         return [dp] if tau == 0 else [dp, (static - x[1]) / tau]
+    return f
 
-    y = _ref(f, [2e6] if tau == 0 else [2e6, 0.0], r.t)
+
+def _relief_steady(q: float) -> float:
+    """The pressure at which the relief passes q (closed form: a root in its band)."""
+    return brentq(lambda p: _orifice(0.62, _poppet(p, 12e6, 13e6, 2e-5), p) - q, 12e6, 13e6, xtol=1e-6)
+
+
+@pytest.mark.parametrize("tau", [0.0, 3e-3])
+def test_pump_relief_accumulator_against_scipy(tau):
+    # starts above the precharge: the crossing (a jump of the node's compliance) is the next test's
+    r = _run(RELIEF_ACC.replace("TAU", repr(tau)).replace("p0 = 2e6", "p0 = 7e6"))
+    y = _ref(_relief_acc_rhs(tau), [7e6] if tau == 0 else [7e6, 0.0], r.t)
     _close(r["p_P"], y[0], 1e-6, "p_P")
     area = _poppet(y[0], 12e6, 13e6, 2e-5) if tau == 0 else y[1]
     _close(r["q_relief"], _orifice(0.62, area, y[0]), 1e-5, "q_relief")
     _close(r["vf_acc"], [_accumulator(p, 5e-5, 6e6, 1.4)[0] for p in y[0]], 1e-6, "vf_acc")
     # the relief held the pressure in its band while the pump delivered more than the load
     assert 12e6 < r.metrics["max_p_P"] < 13e6
+    # steady: the relief passes the pump's flow at the closed form's pressure
+    before = int(np.searchsorted(r.t, 0.099))  # the lagging poppet is still settling there (1e-6)
+    assert r["p_P"][before] == pytest.approx(_relief_steady(4e-4), rel=1e-5)
+    assert r["p_P"][-1] == pytest.approx(_relief_steady(1e-4), rel=1e-9)
+    assert r["q_relief"][-1] == pytest.approx(1e-4, rel=1e-9)
+
+
+def test_accumulator_polytropic_curve():
+    r = _run(RELIEF_ACC.replace("TAU", "0.0").replace("p0 = 2e6", "p0 = 7e6"))
+    pa, vf = r["p_P"] + P_REF, r["vf_acc"]
+    # p·Vgas^n is the precharge's p_pre·v0^n along the whole run (absolute pressures)
+    np.testing.assert_allclose(pa * (5e-5 - vf) ** 1.4, (6e6 + P_REF) * 5e-5**1.4, rtol=1e-12)
+    assert vf.min() > 0
+
+
+def test_accumulator_empty_below_precharge_and_the_crossing():
+    # below the precharge the node is its own volume: p rises at q·βe/V exactly, vf = 0
+    r = _run(RELIEF_ACC.replace("TAU", "0.0").replace("t_end = 0.3", "t_end = 0.08"))
+    below = r["p_P"] + P_REF < 6e6 + P_REF
+    assert below.sum() >= 2 and np.all(r["vf_acc"][below] == 0.0)
+    np.testing.assert_allclose(r["p_P"][below], 2e6 + 4e-4 * BETA / 2e-4 * r.t[below], rtol=1e-12)
+    # the crossing: the compliance jumps (here 48x), so fixed-step RK4 is first order across it,
+    # its error about one step's rise at the fast rate (q·βe/V·dt), against a reference that steps down
+    errs = []
+    for dt, every in [(1e-5, 100), (5e-6, 200)]:
+        text = RELIEF_ACC.replace("TAU", "0.0").replace("t_end = 0.3", "t_end = 0.08")
+        r = _run(text.replace("dt = 2e-5", f"dt = {dt}").replace("save_every = 50", f"save_every = {every}"))
+        y = _ref(_relief_acc_rhs(0.0), [2e6], r.t)
+        err = float(np.max(np.abs(r["p_P"] - y[0])))
+        assert err < 4e-4 * BETA / 2e-4 * dt, (dt, err)
+        errs.append(err)
+    assert 0.35 < errs[1] / errs[0] < 0.65, errs
 
 
 CHECK = """
@@ -294,3 +334,124 @@ def test_component_refusals_are_one_line():
     with pytest.raises(ehpy.ScenarioError, match=r"node\.P\.volume"):
         ehpy.Scenario.loads('model = "network"\n' + RELIEF_ACC.replace("TAU", "0.0").replace(
             "volume = 2e-4\n", ""), "x.toml")
+
+
+# a 5 m line of 10 mm bore, fed at a from a fixed pressure, closed at b: quarter wave c/(4L)
+LINE_L, LINE_A = 5.0, math.pi * 0.005**2
+LINE = f"""
+[sim]
+t_end = 0.5
+dt = 1e-5
+save_every = 2
+[node.S]
+pressure = 1e6
+[node.E]
+p0 = 0.0
+[network.hose]
+type = "line"
+ports = {{ a = "S", b = "E" }}
+r = 0.0
+l = {RHO * LINE_L / LINE_A!r}
+volume = {LINE_A * LINE_L!r}
+segments = NSEG
+"""
+
+
+def _lumped_line_frequency(n: int) -> float:
+    """The lowest resonance [Hz] of n sections (l/n, inner volumes V/n, V/(2n) at the closed end)."""
+    ll, c_all = RHO * LINE_L / LINE_A, LINE_A * LINE_L / BETA
+    m = np.zeros((2 * n, 2 * n))  # states q_1..q_n, p_1..p_n (p_n the closed end; p_0 fixed)
+    for k in range(n):
+        if k > 0:
+            m[k, n + k - 1] = n / ll
+        m[k, n + k] = -n / ll
+        ck = c_all / (2 * n) if k == n - 1 else c_all / n
+        m[n + k, k] = 1 / ck
+        if k < n - 1:
+            m[n + k, k + 1] = -1 / ck
+    return float(np.min(np.abs(np.linalg.eigvals(m).imag))) / (2 * math.pi)
+
+
+def _frequency(t: np.ndarray, x: np.ndarray, guess: float) -> float:
+    """The frequency of the peak of x's Hann-windowed spectrum near guess."""
+    w = np.hanning(len(t)) * (x - x.mean())
+
+    def neg(f: float) -> float:
+        return -abs(np.sum(w * np.exp(-2j * math.pi * f * t)))
+
+    s = minimize_scalar(neg, bounds=(0.8 * guess, 1.1 * guess), method="bounded", options={"xatol": 1e-7})
+    return float(s.x)
+
+
+@pytest.mark.filterwarnings("ignore:.*joined by only one connection")  # the closed end, on purpose
+@pytest.mark.parametrize(("n", "lo", "hi"), [(1, -0.11, -0.09), (4, -0.01, 0.0), (16, -0.001, 0.0)])
+def test_line_converges_to_the_quarter_wave(n, lo, hi):
+    quarter = math.sqrt(BETA / RHO) / (4 * LINE_L)
+    r = _run(LINE.replace("NSEG", str(n)))
+    f = _frequency(r.t, r["p_E"], quarter)
+    # the core's resonance is the lumped chain's (written here as a matrix), which approaches c/(4L)
+    assert f == pytest.approx(_lumped_line_frequency(n), rel=1e-6)
+    assert lo < f / quarter - 1 < hi, f / quarter - 1
+
+
+MOTOR_FIXED = """
+[sim]
+t_end = 0.3
+dt = 1e-5
+save_every = 20
+[node.S]
+pressure = 10e6
+[node.T]
+pressure = 0.0
+[network.m]
+type = "motor"
+ports = { A = "S", B = "T", shaft = "shaft" }
+d = 1.6e-6
+c_leak = 1e-13
+[network.j]
+type = "inertia"
+ports = { shaft = "shaft" }
+j = 0.002
+b = 0.05
+torque = -1.0
+"""
+
+
+def test_motor_inertia_first_order_speed_response():
+    r = _run(MOTOR_FIXED)
+    tau, w_ss = 0.002 / 0.05, (1.6e-6 * 10e6 - 1.0) / 0.05  # j/b and (d·Δp + torque)/b
+    t = r.t
+    np.testing.assert_allclose(r["omega_shaft"], w_ss * (1 - np.exp(-t / tau)), rtol=0, atol=1e-9 * w_ss)
+    np.testing.assert_allclose(r["theta_shaft"], w_ss * (t - tau * (1 - np.exp(-t / tau))), rtol=0,
+                               atol=1e-9 * w_ss * t[-1])
+    np.testing.assert_allclose(r["q_m"], 1.6e-6 * r["omega_shaft"] + 1e-13 * 10e6, rtol=1e-12)
+
+
+CPUMP_FIXED = """
+[sim]
+t_end = 0.1
+dt = 1e-5
+save_every = 10
+[node.T]
+pressure = 0.0
+[node.P]
+pressure = { t = [0.0, 0.1], value = [13e6, 16e6] }
+[network.pump]
+type = "compensated-pump"
+ports = { in = "T", out = "P" }
+d_max = 2e-6
+speed = 150.0
+p_set = 15e6
+p_band = 1e6
+c_leak = 1e-13
+"""
+
+
+def test_compensated_pump_flow_falls_over_its_band():
+    r = _run(CPUMP_FIXED)
+    p = 13e6 + 3e6 * r.t / 0.1
+    d = 2e-6 * np.clip((15e6 - p) / 1e6, 0.0, 1.0)
+    np.testing.assert_allclose(r["d_pump"], d, rtol=0, atol=1e-12 * 2e-6)
+    np.testing.assert_allclose(r["q_pump"], d * 150.0 - 1e-13 * p, rtol=0, atol=1e-10 * 3e-4)
+    # full flow below p_set − p_band, only the leakage's backflow above p_set
+    assert r["q_pump"][p < 13.9e6].min() > 2.9e-4 and np.all(r["q_pump"][p > 15e6] < 0)

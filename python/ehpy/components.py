@@ -208,7 +208,7 @@ COMPONENTS: dict[str, Component] = {
     "relief-valve": Component(
         "a relief valve: a poppet opening over [p_crack, p_full] of pa − pb, q = orifice(area, pa − pb)",
         {"a": Port(), "b": Port()},
-        {"p_crack": P("Pa", "pressure drop a − b at which it starts to open", 13e6),
+        {"p_crack": P("Pa", "pressure drop a − b at which it starts to open", 13e6, ge=0),
          "p_full": P("Pa", "pressure drop a − b at which it is fully open (above p_crack)", 14e6),
          "area_max": P("m²", "fully open area", 2e-5, ge=0),
          "cd": _CD,
@@ -217,7 +217,7 @@ COMPONENTS: dict[str, Component] = {
     "check-valve": Component(
         "a check valve: opens a → b only, over [p_crack, p_full] of pa − pb, plus a laminar leakage",
         {"a": Port(), "b": Port()},
-        {"p_crack": P("Pa", "pressure drop a − b at which it starts to open", 5e4),
+        {"p_crack": P("Pa", "pressure drop a − b at which it starts to open", 5e4, ge=0),
          "p_full": P("Pa", "pressure drop a − b at which it is fully open (above p_crack)", 3e5),
          "area_max": P("m²", "fully open area", 2e-5, ge=0),
          "cd": _CD,
@@ -227,7 +227,7 @@ COMPONENTS: dict[str, Component] = {
         "a gas-charged accumulator: polytropic gas above the precharge, empty below (absolute: p + fluid.p_ref)",
         {"p": Port(compliant=True)},
         {"v0": P("m³", "total (gas) volume", 1e-3, gt=0),
-         "p_pre": P("Pa", "gas precharge pressure (as the node's, relative to fluid.p_ref)", 8.4e6),
+         "p_pre": P("Pa", "gas precharge pressure (as the node's, relative to fluid.p_ref)", 8.4e6, gt=0),
          "n": P("-", "polytropic exponent (1: isothermal, 1.4: adiabatic)", 1.4, ge=1)},
         ("vf_{name}",)),
     "motor": Component(
@@ -253,7 +253,7 @@ COMPONENTS: dict[str, Component] = {
         {"in": Port(), "out": Port()},
         {"d_max": P("m³/rad", "full displacement", 1.6e-6, ge=0),
          "speed": P("rad/s", "shaft speed", 157.0796, signal=True),
-         "p_set": P("Pa", "outlet pressure at which the displacement reaches zero", 12e6),
+         "p_set": P("Pa", "outlet pressure at which the displacement reaches zero", 12e6, gt=0),
          "p_band": P("Pa", "pressure band over which the displacement falls from d_max to 0", 5e5, gt=0),
          "c_leak": P("m³/(s·Pa)", "leakage coefficient (out to in)", 0.0, ge=0),
          "tau": P("s", "compensator lag: d follows its static value at first order; 0: none", 0.0, ge=0)},
