@@ -324,16 +324,35 @@ def test_compensated_pump_and_line_against_scipy():
     assert r["p_P"][-1] == pytest.approx(15e6 - 1e6 * q_load / (2e-6 * 150.0), rel=1e-5)
 
 
-def test_component_refusals_are_one_line():
-    with pytest.raises(ehpy.ScenarioError, match=r"network\.relief\.p_full"):
-        ehpy.Scenario.loads('model = "network"\n' + RELIEF_ACC.replace("TAU", "0.0").replace(
-            "p_full = 13e6", "p_full = 11e6"), "x.toml")
-    with pytest.raises(ehpy.ScenarioError, match=r"segments"):
-        ehpy.Scenario.loads('model = "network"\n' + CPUMP_LINE.replace("segments = 3", "segments = 2.5"),
-                            "x.toml")
-    with pytest.raises(ehpy.ScenarioError, match=r"node\.P\.volume"):
-        ehpy.Scenario.loads('model = "network"\n' + RELIEF_ACC.replace("TAU", "0.0").replace(
-            "volume = 2e-4\n", ""), "x.toml")
+BAD = [
+    (RELIEF_ACC, "p_full = 13e6", "p_full = 11e6", "network.relief.p_full = 11000000.0: must be above p_crack"),
+    (RELIEF_ACC, "p_crack = 12e6", "p_crack = -1", "network.relief.p_crack = -1: must be a number >= 0"),
+    (RELIEF_ACC, "tau = TAU", "tau = -1e-3", "network.relief.tau = -0.001: must be a number >= 0"),
+    (RELIEF_ACC, "n = 1.4", "n = 0.9", "network.acc.n = 0.9: must be a number >= 1"),
+    (RELIEF_ACC, "p_pre = 6e6", "p_pre = 0", "network.acc.p_pre = 0: must be a number > 0"),
+    (RELIEF_ACC, "v0 = 5e-5", "v0 = 0", "network.acc.v0 = 0: must be a number > 0"),
+    (RELIEF_ACC, "volume = 2e-4\n", "", "node.P.volume = 0: an accumulator's compliance vanishes below"),
+    (CHECK, "p_full = 1e6", "p_full = 3e5", "network.cv.p_full = 300000.0: must be above p_crack"),
+    (CHECK, "g_leak = 1e-12", "g_leak = -1e-12", "network.cv.g_leak = -1e-12: must be a number >= 0"),
+    (MOTOR, "d = 1.6e-6", "d = 0", "network.m.d = 0: must be a number > 0"),
+    (MOTOR, "j = 0.002", "j = 0", "network.j.j = 0: must be a number > 0"),
+    (MOTOR, "vs = 2.0", "vs = 0", "network.j.vs = 0: must be a number > 0"),
+    (CPUMP_LINE, "p_band = 1e6", "p_band = 0", "network.pump.p_band = 0: must be a number > 0"),
+    (CPUMP_LINE, "p_set = 15e6", "p_set = -1", "network.pump.p_set = -1: must be a number > 0"),
+    (CPUMP_LINE, "segments = 3", "segments = 2.5", "network.hose.segments = 2.5: must be an integer"),
+    (CPUMP_LINE, "segments = 3", "segments = 2000", "network.hose.segments = 2000: must be an integer from 1 to 1000"),
+    (CPUMP_LINE, "l = 4e7", "l = 0", "network.hose.l = 0: must be a number > 0"),
+]
+
+
+@pytest.mark.parametrize(("text", "old", "new", "message"), BAD, ids=[b[3].split(" =")[0] for b in BAD])
+def test_component_refusals_are_one_line(text, old, new, message):
+    bad = text.replace("TAU", "0.0") if old != "tau = TAU" else text
+    assert old in bad
+    with pytest.raises(ehpy.ScenarioError) as e:
+        ehpy.Scenario.loads('model = "network"\n' + bad.replace(old, new), "x.toml")
+    assert str(e.value).startswith("x.toml: " + message), str(e.value)
+    assert "\n" not in str(e.value)
 
 
 # a 5 m line of 10 mm bore, fed at a from a fixed pressure, closed at b: quarter wave c/(4L)
