@@ -189,9 +189,9 @@ class Network:
 def cmd_draw(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from .plots.base import FORMATS
     from .result import check_out_file
     from .scenario import load_scenario_arg as _scenario
-    from .plots.base import FORMATS
     if Path(args.out).suffix.lower() not in FORMATS:
         raise ScenarioError("--out", "--out", args.out, "the file must end in " + " or ".join(FORMATS))
     check_out_file("--out", args.out)

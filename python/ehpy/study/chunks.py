@@ -16,8 +16,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..guidance import StepSizeWarning
 from ..build import build_info
+from ..guidance import StepSizeWarning
 from ..law import LAW_ERROR, LAW_MARKER, LawError, load_law
 from ..result import atomic_write
 from ..scenario import Scenario
