@@ -60,8 +60,11 @@ pub struct Def {
     pub num: &'static [&'static str],
     /// "number or table" parameters (signals), after the numeric ones in the row
     pub sig: &'static [&'static str],
-    pub make: fn(&mut Inst) -> Result<(Box<dyn Comp>, Info), String>,
+    pub make: fn(&mut Inst) -> Made,
 }
+
+/// What a component's constructor gives: its law and its structure, or a one-line error.
+pub type Made = Result<(Box<dyn Comp>, Info), String>;
 
 /// What the network needs to know of a component's structure.
 #[derive(Clone, Debug, Default)]
