@@ -64,6 +64,9 @@ class Component:
     # (values) -> whether its flow is the same at any port pressure (a source): such a
     # component cannot determine an algebraic node's pressure
     source: Callable[[Mapping[str, Any]], bool] | None = None
+    # pressure parameters the component holds a node at (a relief's setting): with the fixed and
+    # initial pressures they set the default range of status 2 (sim.p_min, sim.p_max)
+    sets: tuple[str, ...] = ()
 
 
 def P(unit: str, meaning: str, default: float, signal: bool = False, **bounds: Any) -> Param:
@@ -87,6 +90,12 @@ def _cylinder_check(v: Mapping[str, Any]) -> tuple[str, str] | None:
     if math.isfinite(v["x_max"]) and not v["vb0"] - v["ab"] * v["x_max"] > 0:
         return "x_max", (f"empties chamber B there (vb0 − ab·x_max = {v['vb0'] - v['ab'] * v['x_max']:.3g} m³); "
                          "the volumes must stay > 0 over [x_min, x_max]")
+    return None
+
+
+def _band_check(v: Mapping[str, Any]) -> tuple[str, str] | None:
+    if not v["p_full"] > v["p_crack"]:
+        return "p_full", f"must be above p_crack = {v['p_crack']!r} (the poppet opens from p_crack to p_full)"
     return None
 
 
@@ -189,4 +198,70 @@ COMPONENTS: dict[str, Component] = {
          "l": P("m", "distance between the ends", 1.5, gt=0),
          "g": P("m/s²", "gravity", 9.81)},
         ("z_{name}", "z_dot_{name}", "theta_{name}", "theta_dot_{name}")),
+    "relief-valve": Component(
+        "a relief valve: a poppet opening from p_crack to p_full across pa − pb, q = orifice(area, pa − pb)",
+        {"a": Port(), "b": Port()},
+        {"p_crack": P("Pa", "pressure drop a → b at which the poppet starts to open", 1e7, ge=0),
+         "p_full": P("Pa", "pressure drop at which it is fully open (above p_crack)", 1.2e7, ge=0),
+         "area_max": P("m²", "opening when fully open", 1e-5, ge=0),
+         "cd": _CD,
+         "tau": P("s", "first-order lag of the opening (the poppet's dynamics); 0: none", 0.0, ge=0)},
+        ("q_{name}",), _band_check, ("p_crack", "p_full"), sets=("p_full",)),
+    "check-valve": Component(
+        "a check valve: opens a → b only, from p_crack to p_full across pa − pb, plus a leakage g_leak both ways",
+        {"a": Port(), "b": Port()},
+        {"p_crack": P("Pa", "pressure drop a → b at which it starts to open", 1e5, ge=0),
+         "p_full": P("Pa", "pressure drop at which it is fully open (above p_crack)", 5e5, ge=0),
+         "area_max": P("m²", "opening when fully open", 1e-5, ge=0),
+         "cd": _CD,
+         "g_leak": P("m³/(s·Pa)", "laminar leakage of the seat, both ways", 0.0, ge=0)},
+        ("q_{name}",), _band_check, ("p_crack", "p_full")),
+    "accumulator": Component(
+        "a gas-charged accumulator: above p_pre the gas follows v_gas = v0·((p_pre + p_ref)/(p + p_ref))^(1/n), "
+        "its fluid v0 − v_gas joins the node; empty below p_pre (the node needs a volume of its own)",
+        {"p": Port()},
+        {"v0": P("m³", "total (gas) volume", 1e-3, gt=0),
+         "p_pre": P("Pa", "precharge pressure, in the nodes' reference (the gas law adds fluid.p_ref)", 5e6, ge=0),
+         "n": P("-", "polytropic exponent (1: isothermal, 1.4: adiabatic)", 1.4, gt=0)},
+        ("vf_{name}",)),
+    "motor": Component(
+        "a hydraulic motor: q = d·ω + c_leak·(pA − pB) from A to B, torque d·(pA − pB) on the shaft",
+        {"A": Port(), "B": Port(), "shaft": Port(ROTATION)},
+        {"d": P("m³/rad", "displacement", 1e-6, ge=0),
+         "c_leak": P("m³/(s·Pa)", "leakage coefficient (A to B)", 0.0, ge=0)},
+        ("q_{name}",), source=lambda v: v["c_leak"] == 0),
+    "inertia": Component(
+        "a rotating body on a rotational node: j·ω' = Στ + torque − b·ω − Fs(ω) (Stribeck friction)",
+        {"shaft": Port(ROTATION, carries=True)},
+        {"j": P("kg·m²", "moment of inertia", 0.01, gt=0),
+         "b": P("N·m·s/rad", "viscous damping", 1e-3, ge=0),
+         "fc": P("N·m", "Coulomb friction torque", 0.0, ge=0),
+         "fs": P("N·m", "static (breakaway) friction torque", 0.0, ge=0),
+         "vs": P("rad/s", "Stribeck speed", 1.0, gt=0),
+         "v_eps": P("rad/s", "smoothing speed of the friction's sign, tanh(ω/v_eps)", 1e-2, gt=0),
+         "theta0": P("rad", "initial angle", 0.0),
+         "omega0": P("rad/s", "initial speed", 0.0),
+         "torque": P("N·m", "external torque τ(t) (a load torque is negative)", 0.0, signal=True)}),
+    "compensated-pump": Component(
+        "a pressure-compensated pump: d = d_max·clamp((p_set − p_out)/p_band, 0, 1), "
+        "q = d·speed − c_leak·(p_out − p_in), from in to out",
+        {"in": Port(), "out": Port()},
+        {"d_max": P("m³/rad", "largest displacement", 1.6e-6, ge=0),
+         "p_set": P("Pa", "outlet pressure at which the displacement reaches 0", 2e7),
+         "p_band": P("Pa", "pressure band over which the displacement falls from d_max to 0", 1e6, gt=0),
+         "c_leak": P("m³/(s·Pa)", "leakage coefficient (out to in)", 0.0, ge=0),
+         "tau": P("s", "first-order lag of the displacement (the compensator); 0: none", 0.0, ge=0),
+         "speed": P("rad/s", "shaft speed", 157.0796, signal=True)},
+        ("q_{name}", "d_{name}"), source=lambda v: v["c_leak"] == 0 and v["tau"] > 0, sets=("p_set",)),
+    "line": Component(
+        "a line with resistance, inertance and volume in n sections: l/n·q' = Δp − r/n·q each, "
+        "volume/(2n) to each end node, n − 1 inner nodes",
+        {"a": Port(compliant=True), "b": Port(compliant=True)},
+        {"r": P("Pa·s/m³", "laminar resistance of the whole line (128·μ·L/(π·d⁴))", 1.2e8, ge=0),
+         "l": P("kg/m⁴", "inertance of the whole line (ρ·L/area)", 1.07e7, gt=0),
+         "volume": P("m³", "oil volume of the whole line (area·L)", 7.85e-5, gt=0),
+         "segments": P("-", "sections the line is lumped in (more: its resonances converge)", 1, ge=1, le=1000,
+                       integer=True),
+         "q0": P("m³/s", "initial flow a → b", 0.0)},
+        ("q_{name}",), source=lambda v: True),
 }

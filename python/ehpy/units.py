@@ -179,8 +179,9 @@ N = DOC["network"] = {
     "sim.method": ("-", "integrator: euler or rk4"),
     "sim.save_every": ("steps", "store every n-th step (t = 0 included)"),
     "sim.t_skip": ("s", "metrics are taken over t ≥ t_skip"),
-    "sim.p_min": ("Pa", ("status 2 when a node pressure falls below (default: −0.05 × the highest fixed "
-                         "or initial pressure; none when no pressure is above 0)")),
+    "sim.p_min": ("Pa", ("status 2 when a node pressure falls below (default: −0.05 × the highest fixed, "
+                         "initial or set pressure, a relief's p_full or a compensated pump's p_set; none when no "
+                         "pressure is above 0)")),
     "sim.p_max": ("Pa", "status 2 when a node pressure rises above (default: 1.05 × that highest pressure)"),
     "sim.force": ("-", "run even when the step-size guidance finds dt unstable for the method"),
     "fluid.beta_e": ("Pa", "effective bulk modulus of the oil (every node without its own)"),

@@ -58,7 +58,7 @@ FLUID: dict[str, Any] = {"beta_e": Num(1.8e9, gt=0), "rho": Num(840.0, gt=0), "p
 SIM: dict[str, Any] = {
     "t_end": Num(0.1, gt=0), "dt": Num(1e-5, gt=0), "method": Text("rk4", ("euler", "rk4")),
     "save_every": Num(10, gt=0, integer=True), "t_skip": Num(0.0, ge=0),
-    # default: -0.05 and 1.05 × the highest fixed or initial pressure (none > 0: no bound)
+    # default: -0.05 and 1.05 × the highest fixed, initial or set pressure (none > 0: no bound)
     "p_min": Num(-math.inf, neg_inf=True, inf=True), "p_max": Num(math.inf, inf=True, neg_inf=True),
     "force": Bool(False),
 }
@@ -228,12 +228,19 @@ def resolve(data: Mapping[str, Any], source: str) -> dict[str, Any]:
         if not who:
             others = [x for x in mech if x != m]
             hint = _suggest(m, others)
-            raise ScenarioError(source, "network", m, f"mechanical node {m} has no body: join a mass to it "
-                                f'([network.NAME] type = "mass", ports = {{ body = "{m}" }})'
+            body = ("an inertia", "inertia", "shaft") if mech[m] == ROTATION else ("a mass", "mass", "body")
+            raise ScenarioError(source, "network", m, f"mechanical node {m} has no body: join {body[0]} to it "
+                                f'([network.NAME] type = "{body[1]}", ports = {{ {body[2]} = "{m}" }})'
                                 + (f" or fix a misspelt node name{hint}" if hint else ""))
         if len(who) > 1:
             raise ScenarioError(source, f"network.{who[1]}.ports", m, f"mechanical node {m} already has its body "
-                                f"({who[0]}); one mass or rod end per mechanical node")
+                                f"({who[0]}); one mass, inertia or rod end per mechanical node")
+    for name, d in out["network"].items():
+        if d["type"] == "accumulator":
+            n = d["ports"]["p"]
+            if "pressure" not in hyd[n] and not hyd[n]["volume"] > 0:
+                raise ScenarioError(source, f"node.{n}.volume", hyd[n]["volume"], f"an accumulator ({name}) empties "
+                                    f"below its precharge, so node {n} needs a volume > 0 of its own")
     _check_determined(out, source)
     _check_names(out, source)
     _check_sim(out, source, "p_min" in raw_sim if isinstance(raw_sim, dict) else False,
@@ -302,7 +309,8 @@ def _check_sim(r: dict[str, Any], source: str, has_min: bool, has_max: bool) -> 
                 raise ScenarioError(source, f"{key}.t", bad,
                                     f"breakpoint not on the time grid i·dt (dt = {dt!r}); move it or change sim.dt")
     highest = max([x for key, sig in _signals_of(r) if key.startswith("node.") for x in _signal_values(sig)]
-                  + [d["p0"] for d in r["node"].values() if "p0" in d] + [0.0])
+                  + [d["p0"] for d in r["node"].values() if "p0" in d]
+                  + [d[k] for d in r["network"].values() for k in COMPONENTS[d["type"]].sets] + [0.0])
     if not has_min:
         sim["p_min"] = -RANGE_MARGIN * highest if highest > 0 else -math.inf
     if not has_max:

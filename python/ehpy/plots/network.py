@@ -111,10 +111,11 @@ def draw_network(resolved: Mapping[str, Any], path: str | os.PathLike[str], titl
 
 
 def plot_network_run(r: Any, path: str | os.PathLike[str], title: str | None = None) -> None:
-    """A network run: node pressures, mechanical positions and flows over time (one panel each
+    """A network run: node pressures, mechanical positions, shaft speeds and flows over time (one panel each
     where the run has such signals)."""
     groups = [("pressure [MPa]", [s for s in r.signals if s.startswith("p_")], MPA),
               ("position [mm]", [s for s in r.signals if s.startswith("x_")], 1e3),
+              ("speed [rad/s]", [s for s in r.signals if s.startswith("omega_")], 1.0),
               ("flow [l/min]", [s for s in r.signals if s.startswith("q_")], 6e4)]
     groups = [g for g in groups if g[1]]
     fig = _figure(figsize=(8, 2.6 * len(groups) + 0.6))

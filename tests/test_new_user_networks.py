@@ -1,0 +1,178 @@
+"""What a new user of networks ran into (the components a lab adds, a stopped run's metrics, the
+builder's and fit's messages), each checked against a closed form or the one-line error it
+should give."""
+
+from __future__ import annotations
+
+import math
+
+import ehpy
+import numpy as np
+import pytest
+from ehpy.components import COMPONENTS
+
+RHO = 840.0
+NEW = ("relief-valve", "check-valve", "accumulator", "motor", "inertia", "compensated-pump", "line")
+
+
+def _orifice(cd: float, area: float, dp: float) -> float:
+    return cd * area * math.sqrt(2.0 / RHO) * math.copysign(math.sqrt(abs(dp)), dp)
+
+
+def _bisect(f, lo: float, hi: float) -> float:  # type: ignore[no-untyped-def]
+    for _ in range(200):
+        m = 0.5 * (lo + hi)
+        lo, hi = (m, hi) if f(m) < 0 else (lo, m)
+    return 0.5 * (lo + hi)
+
+
+def _tank_supply(p_s: float = 1e7) -> ehpy.Network:
+    return ehpy.Network().node("S", pressure=p_s).node("T", pressure=0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# the components the core has are usable from files and the builder
+
+
+@pytest.mark.parametrize("typ", NEW)
+def test_every_core_component_is_a_known_type(typ):
+    assert typ in COMPONENTS
+    # the key reference documents it (docs/keys.md has its block)
+    from pathlib import Path
+    keys_md = (Path(__file__).parents[1] / "docs" / "keys.md").read_text()
+    assert f"network/{typ}" in keys_md
+
+
+def test_relief_valve_holds_the_pressure_its_flow_needs():
+    q = 1e-4
+    net = ehpy.Network().node("T", pressure=0.0).node("P", volume=1e-4, p0=9e6)
+    net.add("Q", "flow-source", a="T", b="P", q=q).add("R", "relief-valve", a="P", b="T")
+    sc = net.scenario(sim={"t_end": 0.1, "dt": 1e-5})
+    r = ehpy.simulate(sc)
+    # the defaults: cracks at 10 MPa, full at 12 MPa, 1e-5 m², cd 0.6
+    want = _bisect(lambda p: _orifice(0.6, 1e-5 * (p - 1e7) / 2e6, p) - q, 1e7, 1.2e7)
+    assert r.metrics["final_p_P"] == pytest.approx(want, rel=1e-9)
+    assert r["q_R"][-1] == pytest.approx(q, rel=1e-9)
+    # a relief's setting is a pressure the network holds: no status 2 for reaching it
+    assert r.status == 0 and sc.get("sim.p_max") == pytest.approx(1.05 * 1.2e7)
+
+
+def test_relief_band_must_open_upwards():
+    net = _tank_supply().add("R", "relief-valve", a="S", b="T", p_crack=1e7, p_full=1e6)
+    with pytest.raises(ehpy.ScenarioError, match=r"network\.R\.p_full = 1000000\.0: must be above p_crack"):
+        net.scenario()
+
+
+@pytest.mark.parametrize("dp", [-2e6, 3e5, 1e6])
+def test_check_valve_opens_one_way(dp):
+    g = 1e-12
+    net = ehpy.Network().node("A", pressure=1e6 + dp).node("B", pressure=1e6)
+    net.add("C", "check-valve", a="A", b="B", g_leak=g)
+    r = ehpy.simulate(net.scenario(sim={"t_end": 1e-3, "dt": 1e-4}))
+    area = 1e-5 * min(max((dp - 1e5) / 4e5, 0.0), 1.0)  # defaults: 0.1 to 0.5 MPa
+    assert r["q_C"][-1] == pytest.approx(_orifice(0.6, area, dp) + g * dp, rel=1e-12)
+
+
+def test_motor_and_inertia_give_a_first_order_speed():
+    d, ps, j, b, load = 1e-6, 1e7, 0.01, 0.05, -2.0
+    net = _tank_supply(ps).add("M", "motor", A="S", B="T", shaft="sh", d=d)
+    net.add("J", "inertia", shaft="sh", j=j, b=b, torque=load)
+    r = ehpy.simulate(net.scenario(sim={"t_end": 1.0, "dt": 1e-4}))
+    w_inf, tau = (d * ps + load) / b, j / b
+    t = r.t
+    np.testing.assert_allclose(r["omega_sh"], w_inf * (1 - np.exp(-t / tau)), rtol=0, atol=1e-9 * w_inf)
+    np.testing.assert_allclose(r["theta_sh"], w_inf * (t - tau * (1 - np.exp(-t / tau))), rtol=0,
+                               atol=1e-9 * w_inf)
+    np.testing.assert_allclose(r["q_M"], d * r["omega_sh"], rtol=1e-12)
+    assert r.metrics["max_abs_omega_sh"] == pytest.approx(r["omega_sh"].max())
+    assert r.metrics["final_theta_sh"] == pytest.approx(r["theta_sh"][-1])
+
+
+def test_a_shaft_without_inertia_is_told_to_join_one():
+    net = _tank_supply().add("M", "motor", A="S", B="T", shaft="sh")
+    with pytest.raises(ehpy.ScenarioError, match=r'join an inertia to it .*type = "inertia", ports = \{ shaft = "sh" \}'):
+        net.scenario()
+    net = _tank_supply().add("M", "motor", A="S", B="T", shaft="sh").add("m", "mass", body="sh")
+    with pytest.raises(ehpy.ScenarioError, match=r"network\.m\.ports\.body = 'sh': joins a rotation node"):
+        net.scenario()
+
+
+def test_compensated_pump_settles_in_its_band():
+    dmax, speed, p_set, band, g = 2e-6, 150.0, 2e7, 1e6, 1e-11
+    net = ehpy.Network().node("T", pressure=0.0).node("P", volume=1e-4, p0=1.5e7)
+    net.add("cp", "compensated-pump", in_="T", out="P", d_max=dmax, speed=speed, p_set=p_set, p_band=band)
+    net.add("load", "laminar", a="P", b="T", g=g)
+    r = ehpy.simulate(net.scenario(sim={"t_end": 0.5, "dt": 1e-5}))
+    # d·speed = g·p with d = dmax·(p_set − p)/band
+    k = dmax * speed / band
+    p = p_set * k / (g + k)
+    assert r.metrics["final_p_P"] == pytest.approx(p, rel=1e-9)
+    assert r["d_cp"][-1] == pytest.approx(g * p / speed, rel=1e-9)
+    assert r.status == 0  # p_set counts as a set pressure of the range
+
+
+def test_accumulator_follows_its_polytropic_curve():
+    v0, p_pre, n = 1e-3, 5e6, 1.4
+    net = ehpy.Network().node("T", pressure=0.0).node("P", volume=1e-4, p0=6e6)
+    net.add("Q", "flow-source", a="T", b="P", q=1e-3).add("acc", "accumulator", p="P", v0=v0, p_pre=p_pre, n=n)
+    r = ehpy.simulate(net.scenario(sim={"t_end": 0.2, "dt": 1e-5, "save_every": 100}))
+    np.testing.assert_allclose(r["vf_acc"], v0 * (1 - (p_pre / r["p_P"]) ** (1 / n)), rtol=1e-12)
+    # the fluid stored: the node's compression plus the accumulator's take, Q·t (βe default)
+    beta = 1.8e9
+    stored = 1e-4 * (r["p_P"] - 6e6) / beta + r["vf_acc"] - r["vf_acc"][0]
+    # the accumulator's fluid is compressed too: (vf/βe)·dp, integrated along the run
+    stored += np.concatenate([[0.0], np.cumsum(0.5 * (r["vf_acc"][1:] + r["vf_acc"][:-1]) * np.diff(r["p_P"]))]) / beta
+    np.testing.assert_allclose(stored, 1e-3 * r.t, rtol=1e-4, atol=1e-9)
+
+
+def test_accumulator_on_a_node_without_volume_says_so():
+    net = ehpy.Network().node("T", pressure=0.0).node("P", p0=6e6)
+    net.add("Q", "flow-source", a="T", b="P", q=1e-3).add("acc", "accumulator", p="P")
+    with pytest.raises(ehpy.ScenarioError, match=r"node\.P\.volume = 0\.0: an accumulator \(acc\) empties below "
+                       r"its precharge, so node P needs a volume > 0 of its own"):
+        net.scenario()
+
+
+def test_line_passes_the_laminar_flow_between_fixed_pressures():
+    r_line, dp = 1e11, 2e6
+    net = ehpy.Network().node("S", pressure=dp).node("T", pressure=0.0)
+    net.add("W", "line", a="S", b="T", r=r_line, segments=3)
+    r = ehpy.simulate(net.scenario(sim={"t_end": 0.05, "dt": 1e-6, "save_every": 100}))
+    assert r.status == 0
+    assert r["q_W"][-1] == pytest.approx(dp / r_line, rel=1e-9)
+
+
+@pytest.mark.parametrize("seg", [0, 2.5, 1001])
+def test_line_segments_are_an_integer_in_range(seg):
+    net = _tank_supply().add("W", "line", a="S", b="T", segments=seg)
+    with pytest.raises(ehpy.ScenarioError, match=r"network\.W\.segments = .*: must be an integer from 1 to 1000"):
+        net.scenario()
+
+
+def test_new_components_from_a_toml_file_and_its_keys(tmp_path):
+    text = '''
+model = "network"
+[sim]
+t_end = 0.05
+dt = 1e-5
+[node.T]
+pressure = 0.0
+[node.P]
+volume = 1e-4
+p0 = 9e6
+[network.Q]
+type = "flow-source"
+ports = { a = "T", b = "P" }
+q = 1e-4
+[network.R]
+type = "relief-valve"
+ports = { a = "P", b = "T" }
+'''
+    sc = ehpy.Scenario.loads(text, "relief.toml")
+    assert sc.get("network.R.p_crack") == 1e7
+    b = ehpy.simulate_batch(sc, {"network.R.area_max": np.array([5e-6, 1e-5, 2e-5])})
+    assert list(b.metrics["status"]) == [0, 0, 0]
+    p = b.metrics["final_p_P"]
+    assert p[0] > p[1] > p[2]  # a larger poppet passes the flow at a lower pressure
+    with pytest.raises(ehpy.ScenarioError, match=r"network\.R\.p_crak = .*did you mean p_crack\?"):
+        sc.replace(**{"network.R.p_crak": 1e6})
