@@ -176,3 +176,20 @@ ports = { a = "P", b = "T" }
     assert p[0] > p[1] > p[2]  # a larger poppet passes the flow at a lower pressure
     with pytest.raises(ehpy.ScenarioError, match=r"network\.R\.p_crak = .*did you mean p_crack\?"):
         sc.replace(**{"network.R.p_crak": 1e6})
+
+
+# ---------------------------------------------------------------------------------------------
+# a run that stopped: its final values are its last samples that are numbers
+
+
+def test_final_metrics_of_a_stopped_run_are_its_last_numbers():
+    sc = ehpy.Scenario.builtin("pump-valve-cylinder").replace(
+        **{"sim.dt": 1e-3, "sim.method": "euler", "sim.save_every": 1})
+    r = ehpy.simulate(sc)
+    assert r.status == 1
+    # the tank is fixed at 0: its final pressure is 0, not NaN
+    assert r.metrics["final_p_T"] == 0.0
+    keep = (r.t <= r.metrics["t_stop"]) & np.isfinite(r["x_rod"])
+    assert np.isfinite(r.metrics["final_x_rod"]) and r.metrics["final_x_rod"] == r["x_rod"][keep][-1]
+    b = ehpy.simulate_batch(sc, {"network.load.m": np.array([10.0, 10.0])})
+    assert list(b.metrics["final_p_T"]) == [0.0, 0.0]

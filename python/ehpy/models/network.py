@@ -435,9 +435,10 @@ def _metrics(resolved: Mapping[str, Any], t: np.ndarray, signals: Mapping[str, n
                 out[:, j] = np.nanmin(a, axis=1)
             elif kind == "max_abs":
                 out[:, j] = np.nanmax(np.abs(a), axis=1)
-            else:  # final: the last valid sample
-                last = np.where(valid.any(axis=1), valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1), 0)
-                out[:, j] = np.where(valid.any(axis=1), a[np.arange(n), last], np.nan)
+            else:  # final: the last valid sample that is a number (a stopped run's sample at t_stop is not)
+                ok = valid & np.isfinite(a)
+                last = np.where(ok.any(axis=1), ok.shape[1] - 1 - np.argmax(ok[:, ::-1], axis=1), 0)
+                out[:, j] = np.where(ok.any(axis=1), a[np.arange(n), last], np.nan)
     return out
 
 
