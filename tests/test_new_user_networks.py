@@ -193,3 +193,14 @@ def test_final_metrics_of_a_stopped_run_are_its_last_numbers():
     assert np.isfinite(r.metrics["final_x_rod"]) and r.metrics["final_x_rod"] == r["x_rod"][keep][-1]
     b = ehpy.simulate_batch(sc, {"network.load.m": np.array([10.0, 10.0])})
     assert list(b.metrics["final_p_T"]) == [0.0, 0.0]
+
+
+# ---------------------------------------------------------------------------------------------
+# messages
+
+
+def test_builder_names_a_misspelt_port_as_a_port():
+    net = _tank_supply()
+    with pytest.raises(ehpy.ScenarioError, match=r"network\.o\.bb = 'T': not a port or parameter of an orifice; "
+                       r"did you mean b\? ports: a, b; parameters: cd, area, p_lam"):
+        net.add("o", "orifice", a="S", bb="T")

@@ -100,7 +100,8 @@ class Network:
         Raises
         ------
         ScenarioError
-            For an unknown type or a name given twice (the scenario checks the rest).
+            For an unknown type, a keyword that is neither a port nor a parameter of the type, or
+            a name given twice (the scenario checks the rest).
 
         Examples
         --------
@@ -115,15 +116,21 @@ class Network:
             from .models.network import _suggest
             raise ScenarioError(self.source, f"{key}.type", type, "unknown component type"
                                 + (_suggest(type, COMPONENTS) or ";") + " types: " + ", ".join(COMPONENTS))
-        known = COMPONENTS[type].ports
+        comp = COMPONENTS[type]
+        known = comp.ports
         joined = dict(ports or {})
         params: dict[str, Any] = {}
         for k, v in values.items():
             port = k[:-1] if k.endswith("_") and k[:-1] in known else k
             if port in known:
                 joined[port] = v
-            else:
+            elif k in comp.params:
                 params[k] = v
+            else:  # a keyword is a port or a parameter: a slip may be either
+                from .models.network import _a, _suggest
+                raise ScenarioError(self.source, f"{key}.{k}", v, f"not a port or parameter of {_a(type)}"
+                                    + (_suggest(k, [*known, *comp.params]) or ";") + " ports: " + ", ".join(known)
+                                    + "; parameters: " + ", ".join(comp.params))
         self.components[name] = {"type": type, "ports": joined, **params}
         return self
 
