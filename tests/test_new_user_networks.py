@@ -204,3 +204,12 @@ def test_builder_names_a_misspelt_port_as_a_port():
     with pytest.raises(ehpy.ScenarioError, match=r"network\.o\.bb = 'T': not a port or parameter of an orifice; "
                        r"did you mean b\? ports: a, b; parameters: cd, area, p_lam"):
         net.add("o", "orifice", a="S", bb="T")
+
+
+def test_fit_names_the_unknown_key_as_given():
+    sc = ehpy.Scenario.builtin("pump-valve-cylinder")
+    from ehpy.analysis.fit import _check_network_keys
+    with pytest.raises(ehpy.ScenarioError) as e:
+        _check_network_keys(sc, ["network.filtr.area"])
+    assert "'network.filtr.area'" in str(e.value) and "'unknown'" not in str(e.value)
+    assert "did you mean network.filter.area?" in str(e.value)

@@ -265,14 +265,14 @@ def _check_keys(sc: Scenario, keys: Sequence[str]) -> dict[str, float]:
     for k in keys:
         if k not in allowed or k.startswith(_NOT_FITTED):
             fit = sorted(a for a in allowed if not a.startswith(_NOT_FITTED))
-            raise ScenarioError("--keys", k, "unknown", "not a key that an open-loop replay can fit; allowed: "
+            raise ScenarioError("--keys", "keys", k, "not a key that an open-loop replay can fit; allowed: "
                                 + ", ".join(fit))
         try:
             v = float(sc.get(k))
         except KeyError:
             x0 = {"plant.x0_1": 0, "plant.x0_2": 1, "plant.x0_3": 2}
             if k not in x0:
-                raise ScenarioError("--keys", k, "unknown", "no such scenario key") from None
+                raise ScenarioError("--keys", "keys", k, "no such scenario key") from None
             v = float(sc.get("plant.x0")[x0[k]])
         if v == 0 or not math.isfinite(v):
             raise ScenarioError(sc.source, k, v, "the starting value must be finite and non-zero (the fit is "
@@ -370,7 +370,7 @@ def _check_network_keys(sc: Scenario, keys: Sequence[str]) -> dict[str, float]:
     for k in keys:
         if k not in allowed:
             from ..schema import did_you_mean
-            raise ScenarioError("--keys", k, "unknown", "not a numeric key of this network"
+            raise ScenarioError("--keys", "keys", k, "not a numeric key of this network"
                                 + (did_you_mean(k, allowed) or ";") + " keys: " + ", ".join(allowed))
         v = sc.model_impl.nominal(sc.resolved, k)
         if v == 0 or not math.isfinite(v):
