@@ -213,3 +213,13 @@ def test_fit_names_the_unknown_key_as_given():
         _check_network_keys(sc, ["network.filtr.area"])
     assert "'network.filtr.area'" in str(e.value) and "'unknown'" not in str(e.value)
     assert "did you mean network.filter.area?" in str(e.value)
+
+
+def test_cli_docs_list_every_built_in_scenario():
+    from pathlib import Path
+
+    from ehpy.scenario import builtin_names
+    text = (Path(__file__).parents[1] / "docs" / "cli.md").read_text()
+    head = text.split("## `ehpy reproduce`")[0]
+    for name in builtin_names():
+        assert f"`{name}`" in head, name
