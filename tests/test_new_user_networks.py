@@ -223,3 +223,19 @@ def test_cli_docs_list_every_built_in_scenario():
     head = text.split("## `ehpy reproduce`")[0]
     for name in builtin_names():
         assert f"`{name}`" in head, name
+
+
+@pytest.mark.parametrize("table", [
+    '[worst_case]\nmetric = "max_x_rd"\nbudget = 32\n',
+    '[reliability]\nevent = { metric = "max_x_rodd", above = 1e-4 }\nmethod = "mc"\n',
+])
+def test_a_misspelt_study_metric_gets_the_closest(tmp_path, capsys, table):
+    from ehpy import cli
+    study = tmp_path / "s.toml"
+    study.write_text('scenario = "pump-valve-cylinder"\nn = 8\n[vary]\n'
+                     '"network.load.m" = { dist = "uniform", rel = 0.1 }\n' + table)
+    command = "worst-case" if "worst_case" in table else "montecarlo"
+    assert cli.main([command, str(study), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no such metric; did you mean max_x_rod? metrics:" in err and "\n" not in err
+    assert not (tmp_path / "out").exists()

@@ -59,6 +59,7 @@ import numpy as np
 
 from ..errors import ScenarioError
 from ..result import atomic_write
+from ..schema import did_you_mean
 
 METHODS = ("mc", "subset", "form-is")
 REL_KEYS = ("event", "method", "target_cov", "budget", "p0", "n", "seed")
@@ -457,7 +458,8 @@ def parse(raw: Any, spec: Any) -> Method:
                             "(or below = ...)")
     metric = ev["metric"]
     if metric not in names:
-        raise ScenarioError(source, "reliability.event.metric", metric, "no such metric; metrics: " + ", ".join(names))
+        raise ScenarioError(source, "reliability.event.metric", metric, "no such metric" + (did_you_mean(str(metric), names) or ";")
+                            + " metrics: " + ", ".join(names))
     direction = "above" if "above" in ev else "below"
     lim = ev[direction]
     if isinstance(lim, bool) or not isinstance(lim, (int, float)) or not math.isfinite(lim):

@@ -50,6 +50,7 @@ import numpy as np
 from .. import _toml
 from ..errors import ScenarioError
 from ..result import atomic_write
+from ..schema import did_you_mean
 
 METHODS = ("sobol", "morris")
 # bootstrap resamples: the intervals settle by a few thousand, and SALib holds resamples × n
@@ -151,7 +152,8 @@ def parse(raw: Any, spec: Any) -> Design:
         raise ScenarioError(source, "sensitivity.metrics", metrics, "must be a list of metrics: " + ", ".join(names))
     for m in metrics:
         if m not in names:
-            raise ScenarioError(source, "sensitivity.metrics", m, "no such metric; metrics: " + ", ".join(names))
+            raise ScenarioError(source, "sensitivity.metrics", m, "no such metric" + (did_you_mean(str(m), names) or ";")
+                                + " metrics: " + ", ".join(names))
     second = _bool(source, "sensitivity.second_order", raw.get("second_order", True))
     levels = _posint(source, "sensitivity.levels", raw.get("levels", 4), 2)
     if levels % 2:

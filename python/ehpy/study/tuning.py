@@ -64,6 +64,7 @@ import numpy as np
 from ..errors import ScenarioError
 from ..guidance import StepSizeWarning
 from ..result import atomic_write, strict_json
+from ..schema import did_you_mean
 from .spec import CONTROLLERS
 
 STATS = ("mean", "p50", "p95", "max", "cvar90")
@@ -204,7 +205,8 @@ def parse(spec: Any) -> TuneSpec:
     metric = obj.get("metric", "rmse_e")
     metrics = [m for m in SERVO_METRICS if m not in ("status", "t_stop")]
     if metric not in metrics:
-        raise ScenarioError(source, "tune.objective.metric", metric, "no such metric; metrics: " + ", ".join(metrics))
+        raise ScenarioError(source, "tune.objective.metric", metric, "no such metric" + (did_you_mean(str(metric), metrics) or ";")
+                            + " metrics: " + ", ".join(metrics))
     stat = obj.get("stat", "p95")
     if stat not in STATS:
         raise ScenarioError(source, "tune.objective.stat", stat, "must be one of " + ", ".join(f'"{s}"' for s in STATS))

@@ -55,6 +55,7 @@ import numpy as np
 
 from ..errors import ScenarioError
 from ..result import atomic_write
+from ..schema import did_you_mean
 
 WC_KEYS = ("metric", "minimise", "budget", "tail", "popsize", "sigma0", "seed")
 FORMAT = "ehpy-worst-case/1"
@@ -126,7 +127,8 @@ def parse(spec: Any) -> WorstSpec:
     names = [m for m in spec.metric_names if m not in ("status", "t_stop")]
     metric = raw.get("metric", "max_abs_e" if "max_abs_e" in names else names[0])
     if metric not in names:
-        raise ScenarioError(source, "worst_case.metric", metric, "no such metric; metrics: " + ", ".join(names))
+        raise ScenarioError(source, "worst_case.metric", metric, "no such metric" + (did_you_mean(str(metric), names) or ";")
+                            + " metrics: " + ", ".join(names))
     minimise = raw.get("minimise", False)
     if not isinstance(minimise, bool):
         raise ScenarioError(source, "worst_case.minimise", minimise, "must be true or false")
