@@ -239,3 +239,13 @@ def test_a_misspelt_study_metric_gets_the_closest(tmp_path, capsys, table):
     err = capsys.readouterr().err.strip()
     assert "no such metric; did you mean max_x_rod? metrics:" in err and "\n" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_stability_of_a_network_does_not_call_an_unestimated_step_ok():
+    from ehpy.guidance import guidance_lines
+    # a step at which the run diverges (status 1): the guidance has no estimate, so no verdict
+    sc = ehpy.Scenario.builtin("pump-valve-cylinder").replace(**{"sim.dt": 1e-3, "sim.method": "euler"})
+    lines = guidance_lines(sc)
+    assert lines[0].endswith(": NOT ESTIMATED"), lines
+    assert not any(line.rstrip().endswith(("OK", "modes (fastest first):")) for line in lines)
+    assert "ehpy convergence" in "\n".join(lines)

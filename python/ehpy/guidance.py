@@ -125,6 +125,11 @@ class Guidance:
         head = f"step-size guidance for sim.method = {self.method}, sim.dt = {self.dt:g}"
         if self.control_period > 0:
             head += f", sim.control_period = {self.control_period:g}"
+        estimated = self.modes or self.sampled_loop is not None or any(math.isfinite(v[0]) for v in self.limits.values())
+        if not estimated:
+            # nothing was estimated (a network): no verdict to give, and no limits to list
+            tail = f"  {self.message}; ehpy convergence SCENARIO checks the step"
+            return [f"{head}: NOT ESTIMATED", *(f"  {w}" for w in self.warnings), tail]
         out = [f"{head}: {self.verdict.upper()}"]
         out += [f"  {w}" for w in self.warnings] or [f"  {self.message}"]
         lims = []
