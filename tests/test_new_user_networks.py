@@ -249,3 +249,16 @@ def test_stability_of_a_network_does_not_call_an_unestimated_step_ok():
     assert lines[0].endswith(": NOT ESTIMATED"), lines
     assert not any(line.rstrip().endswith(("OK", "modes (fastest first):")) for line in lines)
     assert "ehpy convergence" in "\n".join(lines)
+
+
+def test_a_network_batch_and_study_do_not_claim_runs_within_a_step_limit(tmp_path):
+    sc = ehpy.Scenario.builtin("pump-valve-cylinder").replace(**{"sim.t_end": 0.01})
+    b = ehpy.simulate_batch(sc, {"network.load.m": np.array([8.0, 12.0])})
+    assert np.isnan(b.metrics["dt_over_limit"]).all()  # not assessed, rather than 0 (within)
+    from ehpy import cli
+    study = tmp_path / "s.toml"
+    study.write_text('scenario = "pump-valve-cylinder"\nn = 4\n[set]\n"sim.t_end" = 0.01\n[vary]\n'
+                     '"network.load.m" = { dist = "uniform", rel = 0.1 }\n')
+    assert cli.main(["montecarlo", str(study), "--out", str(tmp_path / "out")]) == 0
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert "- step size: not assessed" in summary and "within its own stability limit" not in summary

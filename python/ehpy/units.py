@@ -294,7 +294,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "final_theta": ("rad", "rod tilt at t_end"),
     # beside the metrics of a batch or a study: the run's own step-size verdict (docs/numerics.md)
     "dt_over_limit": ("-", ("1: beyond the run's own step-size limit (run alone it would be refused); 0: within; "
-                            "empty: not assessed (a Python law, or values refused)")),
+                            "empty: not assessed (a network, a Python law, or values refused)")),
     "dt_limit": ("s", "the run's own stability limit dt for its method (inf: none)"),
 }
 _PER_CYLINDER = re.compile(r"(.+)_([0-9]+)$")

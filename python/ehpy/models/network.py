@@ -625,6 +625,11 @@ class NetworkModel(Model):
                 "message": "no step-size estimate for networks (a diverging run ends with status 1)",
                 "limits": {m: (math.inf, None) for m in ("euler", "rk4", "implicit")}}
 
+    def guidance_batch(self, sc: Scenario, overrides: Mapping[str, np.ndarray], n: int,
+                       threads: int | None) -> tuple[np.ndarray, np.ndarray]:
+        # no estimate (guidance above): every run is "not assessed", never "within its limit"
+        return np.full(n, -1, dtype=np.int8), np.full(n, np.nan)
+
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         return key_spec(resolved, key)
 

@@ -86,6 +86,9 @@ def _step_lines(df: Any) -> list[str]:
     over = df["dt_over_limit"].to_numpy(dtype=float) == 1
     if not over.any():
         unassessed = int(np.isnan(df["dt_over_limit"].to_numpy(dtype=float)).sum())
+        if unassessed == len(df):
+            return [("- step size: not assessed (no step-size estimate for this model or law: a run that diverges "
+                     "ends with status 1; `ehpy convergence` checks the step)")]
         return ["- step size: every run within its own stability limit (`dt_over_limit` = 0)"
                 + (f"; {unassessed} runs not assessed (a Python law, or values refused)" if unassessed else "")]
     parts = []
