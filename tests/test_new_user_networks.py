@@ -262,3 +262,13 @@ def test_a_network_batch_and_study_do_not_claim_runs_within_a_step_limit(tmp_pat
     assert cli.main(["montecarlo", str(study), "--out", str(tmp_path / "out")]) == 0
     summary = (tmp_path / "out" / "summary.md").read_text()
     assert "- step size: not assessed" in summary and "within its own stability limit" not in summary
+
+
+def test_a_type_changed_by_set_names_every_parameter_the_new_type_lacks():
+    sc = ehpy.Scenario.builtin("pump-valve-cylinder")
+    with pytest.raises(ehpy.ScenarioError, match=r"network\.filter\.type = 'laminar': a laminar has no parameter "
+                       r"cd, area of the orifice it replaces; change the type in the file \(parameters of a "
+                       r"laminar: g\)"):
+        sc.replace(**{"network.filter.type": "laminar"})
+    # a type that takes the same parameters is a change like any other
+    assert sc.replace(**{"network.line.g": 2e-10}).get("network.line.g") == 2e-10

@@ -545,6 +545,15 @@ class NetworkModel(Model):
         if p[0] == "node" and len(p) >= 2 and p[1] not in resolved["node"]:
             raise ScenarioError(source, key, value, "no such node" + (_suggest(p[1], resolved["node"]) or ";")
                                 + " nodes: " + ", ".join(resolved["node"]))
+        if (p[0] == "network" and len(p) == 3 and p[2] == "type" and value in COMPONENTS
+                and isinstance(raw.get("network", {}).get(p[1]), dict)):
+            # a new type keeps the file's parameters: say which the new type lacks, not just the first
+            old = raw["network"][p[1]]
+            lacks = [k for k in old if k not in ("type", "ports") and k not in COMPONENTS[value].params]
+            if lacks:
+                raise ScenarioError(source, key, value, f"{_a(value)} has no parameter {', '.join(lacks)} of the "
+                                    f"{old.get('type')} it replaces; change the type in the file (parameters of "
+                                    f"{_a(value)}: {', '.join(COMPONENTS[value].params)})")
         set_dotted(raw, key, value, source)
 
     def describe(self, resolved: Mapping[str, Any]) -> str:
