@@ -272,3 +272,28 @@ def test_a_type_changed_by_set_names_every_parameter_the_new_type_lacks():
         sc.replace(**{"network.filter.type": "laminar"})
     # a type that takes the same parameters is a change like any other
     assert sc.replace(**{"network.line.g": 2e-10}).get("network.line.g") == 2e-10
+
+
+@pytest.mark.filterwarnings("ignore::ehpy.models.network.NetworkWarning")
+@pytest.mark.parametrize("sim", [{}, {"p_max": 1.5e7}])
+def test_a_batch_run_gets_the_pressure_range_it_would_have_alone(sim):
+    # a closed volume holds its initial pressure: 1.05 × p0 is its default range, row by row
+    net = ehpy.Network().node("T", pressure=0.0).node("P", volume=1e-4, p0=1e7)
+    net.add("leak", "laminar", a="P", b="T", g=1e-15)
+    sc = net.scenario(sim={"t_end": 0.01, **sim})
+    p0 = np.array([1e7, 2e7, 1e7, 3e7])
+    b = ehpy.simulate_batch(sc, {"node.P.p0": p0})
+    alone = [ehpy.simulate(sc.replace(**{"node.P.p0": float(v)})).status for v in p0]
+    assert list(b.metrics["status"]) == alone
+    assert alone == ([0, 0, 0, 0] if not sim else [0, 2, 0, 2])
+    np.testing.assert_array_equal(b.metrics["max_p_P"], p0)
+    # a relief's setting moves the range too
+    net = ehpy.Network().node("T", pressure=0.0).node("P", volume=1e-4, p0=1e6)
+    net.add("Q", "flow-source", a="T", b="P", q=1e-4).add("R", "relief-valve", a="P", b="T", p_crack=5e6,
+                                                            p_full=6e6)
+    sc = net.scenario(sim={"t_end": 0.2, "dt": 1e-5})
+    full = np.array([6e6, 1.2e7])
+    b = ehpy.simulate_batch(sc, {"network.R.p_crack": full - 1e6, "network.R.p_full": full})
+    alone = [ehpy.simulate(sc.replace(**{"network.R.p_crack": float(v - 1e6), "network.R.p_full": float(v)})).status
+             for v in full]
+    assert list(b.metrics["status"]) == alone == [0, 0]

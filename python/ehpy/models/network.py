@@ -308,15 +308,80 @@ def _check_sim(r: dict[str, Any], source: str, has_min: bool, has_max: bool) -> 
             if bad is not None:
                 raise ScenarioError(source, f"{key}.t", bad,
                                     f"breakpoint not on the time grid i·dt (dt = {dt!r}); move it or change sim.dt")
-    highest = max([x for key, sig in _signals_of(r) if key.startswith("node.") for x in _signal_values(sig)]
-                  + [d["p0"] for d in r["node"].values() if "p0" in d]
-                  + [d[k] for d in r["network"].values() for k in COMPONENTS[d["type"]].sets] + [0.0])
+    lo, hi = default_range(_highest(r, {}))
     if not has_min:
-        sim["p_min"] = -RANGE_MARGIN * highest if highest > 0 else -math.inf
+        sim["p_min"] = lo
     if not has_max:
-        sim["p_max"] = (1 + RANGE_MARGIN) * highest if highest > 0 else math.inf
+        sim["p_max"] = hi
     if not sim["p_min"] < sim["p_max"]:
         raise ScenarioError(source, "sim.p_max", sim["p_max"], f"must be above sim.p_min = {sim['p_min']!r}")
+
+
+def _range_keys(r: Mapping[str, Any]) -> dict[str, float]:
+    """The batch keys the default pressure range depends on, with their values: every initial
+    pressure and every set pressure (a relief's p_full, a compensated pump's p_set)."""
+    out = {f"node.{n}.p0": float(d["p0"]) for n, d in r["node"].items() if "p0" in d}
+    for c, d in r["network"].items():
+        out.update({f"network.{c}.{k}": float(d[k]) for k in COMPONENTS[d["type"]].sets})
+    return out
+
+
+def _highest(r: Mapping[str, Any], changed: Mapping[str, float]) -> float:
+    """The highest fixed, initial or set pressure, with `changed` over the scenario's values."""
+    fixed = [x for key, sig in _signals_of(r) if key.startswith("node.") for x in _signal_values(sig)]
+    return max(fixed + [float(changed.get(k, v)) for k, v in _range_keys(r).items()] + [0.0])
+
+
+def default_range(highest: float) -> tuple[float, float]:
+    """The default [sim.p_min, sim.p_max] of a network whose highest pressure is `highest`."""
+    if highest > 0:
+        return -RANGE_MARGIN * highest, (1 + RANGE_MARGIN) * highest
+    return -math.inf, math.inf
+
+
+def _row_ranges(sc: Scenario, keys: list[str], values: np.ndarray) -> np.ndarray | None:
+    """(n, 2) default pressure range of each batch row, as each run alone would get it, or None
+    when every row has the scenario's own (the range is given, or no key it depends on varies)."""
+    raw_sim = sc.raw.get("sim", {})
+    given = [k for k in ("p_min", "p_max") if isinstance(raw_sim, dict) and k in raw_sim]
+    deps = _range_keys(sc.resolved)
+    cols = [j for j, k in enumerate(keys) if k in deps]
+    if len(given) == 2 or not cols:
+        return None
+    sim = sc.resolved["sim"]
+    out = np.empty((len(values), 2))
+    for i, row in enumerate(values):
+        lo, hi = default_range(_highest(sc.resolved, {keys[j]: row[j] for j in cols}))
+        out[i] = (sim["p_min"] if "p_min" in given else lo, sim["p_max"] if "p_max" in given else hi)
+    return out
+
+
+def _batch_by_range(plan: dict[str, Any], keys: list[str], values: np.ndarray, threads: int,
+                    ranges: np.ndarray | None) -> dict[str, Any]:
+    """The core's batch, one call per distinct pressure range of the rows (the plan's range is
+    one pair), its outputs put back in row order."""
+    run = _core_fn("network_batch")
+    if ranges is None or len(values) == 0:
+        return dict(run(plan, keys, values, threads))
+    pairs, which = np.unique(ranges, axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    n = len(values)
+    out: dict[str, Any] = {}
+    for g, (lo, hi) in enumerate(pairs):
+        rows = np.flatnonzero(which == g)
+        part = dict(plan, sim={**plan["sim"], "p_min": float(lo), "p_max": float(hi)})
+        o = run(part, keys, np.ascontiguousarray(values[rows]), threads)
+        if not out:
+            out = {"t": np.asarray(o["t"]), "message": [""] * n,
+                   "signals": {k: np.full((n, *np.asarray(v).shape[1:]), np.nan) for k, v in o["signals"].items()},
+                   "status": np.zeros(n, dtype=np.asarray(o["status"]).dtype), "t_stop": np.full(n, np.nan)}
+        for k, v in o["signals"].items():
+            out["signals"][k][rows] = np.asarray(v)
+        out["status"][rows] = np.asarray(o["status"])
+        out["t_stop"][rows] = np.asarray(o["t_stop"], dtype=np.float64)
+        for i, msg in zip(rows, o["message"]):
+            out["message"][int(i)] = msg
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -597,8 +662,9 @@ class NetworkModel(Model):
         if refused:
             values = values.copy()
             values[list(refused)] = np.nan
-        try:
-            out = _core_fn("network_batch")(plan, keys, values, int(threads or os.cpu_count() or 1))
+        try:  # each row with the default pressure range it would have alone (status 2)
+            out = _batch_by_range(plan, keys, values, int(threads or os.cpu_count() or 1),
+                                  _row_ranges(sc, keys, values))
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
         if progress is not None:
