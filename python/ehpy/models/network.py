@@ -14,9 +14,10 @@ A network scenario (every key but the components' ``type`` and ``ports`` optiona
     area = { t = [0.0, 0.1], a = [0.0, 1e-5] }
 
 The component types, their ports and parameters are one table, :data:`ehpy.components.COMPONENTS`.
-Mechanical nodes (a cylinder's ``rod``, a mass's ``body``) are the names mechanical ports join;
-a ``mass`` (or a ``rod``) on each carries its states. A hydraulic node without volume whose
-components bring none (no cylinder chamber, no spring-piston) is algebraic: its pressure solves
+Mechanical nodes (a cylinder's ``rod``, a mass's ``body``, a motor's ``shaft``) are the names
+mechanical ports join; a ``mass`` (or a ``rod``) on each translational one and an ``inertia`` on
+each rotational one carries its states. A hydraulic node without volume whose components bring
+none (no cylinder chamber, no spring-piston, no line end) is algebraic: its pressure solves
 the flow balance at every evaluation.
 
 The front validates the scenario, compiles it to a plan (a plain dict: nodes, mechanical nodes,
@@ -26,7 +27,9 @@ components with node indices, numbers and signals) and hands that to the core
 Signals: ``p_<node>`` (every hydraulic node), ``x_<m>``, ``v_<m>`` (every translational mechanical
 node), then each component's own (:data:`ehpy.components.COMPONENTS`): ``q_<component>`` (two-port
 flows, positive from the first port to the second), ``q_<valve>_A``, ``q_<valve>_B``, ``xv_<valve>``,
-``u_<valve>``, a spring-piston's ``x_``, an actuator's ``x3_``, a rod's ``z_``, ``theta_``, …. Metrics (over t ≥ t_skip, on the
+``u_<valve>``, a spring-piston's ``x_``, an actuator's ``x3_``, a rod's ``z_``, ``theta_``, an
+accumulator's ``vf_``, a compensated pump's ``d_``, …; ``theta_<m>``, ``omega_<m>`` for a
+rotational node. Metrics (over t ≥ t_skip, on the
 saved samples): ``status``, ``t_stop``, ``max_p_<node>``, ``min_p_<node>``, ``final_p_<node>``,
 ``max_x_<m>``, ``min_x_<m>``, ``final_x_<m>``, ``max_abs_v_<m>``.
 """
