@@ -297,3 +297,13 @@ def test_a_batch_run_gets_the_pressure_range_it_would_have_alone(sim):
     alone = [ehpy.simulate(sc.replace(**{"network.R.p_crack": float(v - 1e6), "network.R.p_full": float(v)})).status
              for v in full]
     assert list(b.metrics["status"]) == alone == [0, 0]
+
+
+def test_worst_case_of_a_network_defaults_to_its_headline_not_a_tank(tmp_path):
+    from ehpy.study.spec import load_study
+    from ehpy.study.worst_case import parse
+    study = tmp_path / "s.toml"
+    study.write_text('scenario = "pump-valve-cylinder"\nn = 8\n[vary]\n'
+                     '"network.load.m" = { dist = "uniform", rel = 0.1 }\n[worst_case]\nbudget = 32\n')
+    ws = parse(load_study(str(study)))
+    assert ws.metric == "max_x_rod"  # it was max_p_T, the tank's constant 0 Pa

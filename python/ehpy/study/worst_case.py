@@ -125,7 +125,11 @@ def parse(spec: Any) -> WorstSpec:
                             "the worst case searches independent keys; give the fitted keys as [vary] ranges "
                             "(e.g. estimate ± 3 standard errors) instead")
     names = [m for m in spec.metric_names if m not in ("status", "t_stop")]
-    metric = raw.get("metric", "max_abs_e" if "max_abs_e" in names else names[0])
+    default = "max_abs_e" if "max_abs_e" in names else names[0]
+    if default not in ("max_abs_e",) and not spec.circuit:
+        # a network's first metric is a node's pressure (often a tank's, a constant): its headline instead
+        default = next((m for m in spec.model.headline_metrics(spec.scenario.resolved) if m in names), default)
+    metric = raw.get("metric", default)
     if metric not in names:
         raise ScenarioError(source, "worst_case.metric", metric, "no such metric" + (did_you_mean(str(metric), names) or ";")
                             + " metrics: " + ", ".join(names))
