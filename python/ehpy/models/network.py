@@ -352,11 +352,17 @@ def _row_ranges(sc: Scenario, keys: list[str], values: np.ndarray) -> np.ndarray
     if len(given) == 2 or not cols:
         return None
     sim = sc.resolved["sim"]
-    out = np.empty((len(values), 2))
-    for i, row in enumerate(values):
-        lo, hi = default_range(_highest(sc.resolved, {keys[j]: row[j] for j in cols}))
-        out[i] = (sim["p_min"] if "p_min" in given else lo, sim["p_max"] if "p_max" in given else hi)
-    return out
+    # the highest pressure of the keys that stay, then of each row's varied ones
+    rest = _highest(sc.resolved, {keys[j]: -math.inf for j in cols})
+    highest = np.maximum(rest, np.max(values[:, cols], axis=1))
+    has = highest > 0
+    lo = np.where(has, -RANGE_MARGIN * highest, -math.inf)
+    hi = np.where(has, (1 + RANGE_MARGIN) * highest, math.inf)
+    if "p_min" in given:
+        lo[:] = sim["p_min"]
+    if "p_max" in given:
+        hi[:] = sim["p_max"]
+    return np.column_stack([lo, hi])
 
 
 def _batch_by_range(plan: dict[str, Any], keys: list[str], values: np.ndarray, threads: int,
