@@ -307,3 +307,16 @@ def test_worst_case_of_a_network_defaults_to_its_headline_not_a_tank(tmp_path):
                      '"network.load.m" = { dist = "uniform", rel = 0.1 }\n[worst_case]\nbudget = 32\n')
     ws = parse(load_study(str(study)))
     assert ws.metric == "max_x_rod"  # it was max_p_T, the tank's constant 0 Pa
+
+
+def test_a_saved_network_keeps_following_its_pressures():
+    sc = ehpy.Scenario.builtin("pump-valve-cylinder")
+    text = sc.to_toml()
+    again = ehpy.Scenario.loads(text, "saved.toml")
+    assert again.resolved == sc.resolved
+    # the derived range is not frozen into the file: a higher supply moves it
+    edited = ehpy.Scenario.loads(text.replace("p0 = 10000000.0", "p0 = 20000000.0"), "edited.toml")
+    assert edited.get("sim.p_max") == pytest.approx(1.05 * 2e7)
+    # a range the file gives stays
+    given = ehpy.Scenario.loads(ehpy.Scenario.loads(text.replace("[sim]\n", "[sim]\np_max = 3e7\n")).to_toml())
+    assert given.get("sim.p_max") == 3e7

@@ -165,7 +165,7 @@ def _every_key(arg: str) -> str:
     from .scenario import Scenario
     from .units import doc_entry
     sc = Scenario.from_arg(arg)
-    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in sc.resolved.items()}
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in sc.model_impl.written(sc.resolved).items()}
     foot = []
     ctl = data.get("controller")
     if isinstance(ctl, dict) and "model" in ctl:

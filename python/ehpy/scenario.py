@@ -321,7 +321,7 @@ class Scenario:
         """
         cached = self.__dict__.get("_toml")
         if cached is None:
-            cached = self.__dict__["_toml"] = dumps_toml(self.resolved)
+            cached = self.__dict__["_toml"] = dumps_toml(self.model_impl.written(self.resolved))
         return cached
 
     def save(self, path: str | os.PathLike[str]) -> None:

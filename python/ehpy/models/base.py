@@ -213,6 +213,11 @@ class Model(abc.ABC):
         of it): a batch then checks such columns at once. No unless a model says so."""
         return False
 
+    def written(self, resolved: Mapping[str, Any]) -> Mapping[str, Any]:
+        """The resolved scenario as a file writes it (:meth:`Scenario.to_toml`): every key, unless
+        a model leaves out defaults it derives from others (so that an edit of those reaches them)."""
+        return resolved
+
     @abc.abstractmethod
     def plot(self, r: Result, path: str | os.PathLike[str], title: str | None = None) -> None:
         """The figure of one run."""

@@ -709,6 +709,14 @@ class NetworkModel(Model):
                 "message": "no step-size estimate for networks (a diverging run ends with status 1)",
                 "limits": {m: (math.inf, None) for m in ("euler", "rk4", "implicit")}}
 
+    def written(self, resolved: Mapping[str, Any]) -> Mapping[str, Any]:
+        # the default pressure range follows the initial and set pressures: written out, an edit of
+        # p0 or a relief's setting would keep the old range (status 2)
+        lo, hi = default_range(_highest(resolved, {}))
+        sim = {k: v for k, v in resolved["sim"].items()
+               if not (k == "p_min" and v == lo) and not (k == "p_max" and v == hi)}
+        return {**resolved, "sim": sim}
+
     def guidance_batch(self, sc: Scenario, overrides: Mapping[str, np.ndarray], n: int,
                        threads: int | None) -> tuple[np.ndarray, np.ndarray]:
         # no estimate (guidance above): every run is "not assessed", never "within its limit"
