@@ -331,7 +331,7 @@ BAD = [
     (RELIEF_ACC, "n = 1.4", "n = 0.9", "network.acc.n = 0.9: must be a number >= 1"),
     (RELIEF_ACC, "p_pre = 6e6", "p_pre = 0", "network.acc.p_pre = 0: must be a number > 0"),
     (RELIEF_ACC, "v0 = 5e-5", "v0 = 0", "network.acc.v0 = 0: must be a number > 0"),
-    (RELIEF_ACC, "volume = 2e-4\n", "", "node.P.volume = 0: an accumulator's compliance vanishes below"),
+    (RELIEF_ACC, "volume = 2e-4\n", "", "node.P.volume = 0.0: an accumulator (acc) empties below its precharge"),
     (CHECK, "p_full = 1e6", "p_full = 3e5", "network.cv.p_full = 300000.0: must be above p_crack"),
     (CHECK, "g_leak = 1e-12", "g_leak = -1e-12", "network.cv.g_leak = -1e-12: must be a number >= 0"),
     (MOTOR, "d = 1.6e-6", "d = 0", "network.m.d = 0: must be a number > 0"),

@@ -64,6 +64,9 @@ class Component:
     # (values) -> whether its flow is the same at any port pressure (a source): such a
     # component cannot determine an algebraic node's pressure
     source: Callable[[Mapping[str, Any]], bool] | None = None
+    # pressure parameters the component holds a node at (a relief's setting): with the fixed and
+    # initial pressures they set the default range of status 2 (sim.p_min, sim.p_max)
+    sets: tuple[str, ...] = ()
 
 
 def P(unit: str, meaning: str, default: float, signal: bool = False, **bounds: Any) -> Param:
@@ -213,7 +216,7 @@ COMPONENTS: dict[str, Component] = {
          "area_max": P("m²", "fully open area", 2e-5, ge=0),
          "cd": _CD,
          "tau": P("s", "poppet lag: the area follows its static value at first order; 0: none", 0.0, ge=0)},
-        ("q_{name}",), _band_check, ("p_crack", "p_full")),
+        ("q_{name}",), _band_check, ("p_crack", "p_full"), sets=("p_full",)),
     "check-valve": Component(
         "a check valve: opens a → b only, over [p_crack, p_full] of pa − pb, plus a laminar leakage",
         {"a": Port(), "b": Port()},
@@ -235,7 +238,7 @@ COMPONENTS: dict[str, Component] = {
         {"A": Port(), "B": Port(), "shaft": Port(ROTATION)},
         {"d": P("m³/rad", "displacement", 1.6e-6, gt=0),
          "c_leak": P("m³/(s·Pa)", "leakage coefficient (A to B)", 0.0, ge=0)},
-        ("q_{name}",)),
+        ("q_{name}",), source=lambda v: v["c_leak"] == 0),
     "inertia": Component(
         "a rotating body on a rotational node: j·ω' = Στ + torque − b·ω − Fs(ω) (Stribeck friction)",
         {"shaft": Port(ROTATION, carries=True)},
@@ -257,7 +260,7 @@ COMPONENTS: dict[str, Component] = {
          "p_band": P("Pa", "pressure band over which the displacement falls from d_max to 0", 5e5, gt=0),
          "c_leak": P("m³/(s·Pa)", "leakage coefficient (out to in)", 0.0, ge=0),
          "tau": P("s", "compensator lag: d follows its static value at first order; 0: none", 0.0, ge=0)},
-        ("q_{name}", "d_{name}"), source=lambda v: v["tau"] > 0 and v["c_leak"] == 0),
+        ("q_{name}", "d_{name}"), source=lambda v: v["tau"] > 0 and v["c_leak"] == 0, sets=("p_set",)),
     "line": Component(
         "a line: laminar resistance r, inertance l and volume in `segments` sections (l/n·q' = Δp − r/n·q)",
         {"a": Port(compliant=True), "b": Port(compliant=True)},
@@ -267,5 +270,5 @@ COMPONENTS: dict[str, Component] = {
          "segments": P("-", "lumped sections n (n − 1 inner nodes of volume/n); fixed for a batch", 1, integer=True,
                        ge=1),
          "q0": P("m³/s", "initial flow a → b", 0.0)},
-        ("q_{name}",), _line_check, ("segments",)),
+        ("q_{name}",), _line_check, ("segments",), source=lambda v: True),
 }

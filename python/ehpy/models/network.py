@@ -14,9 +14,10 @@ A network scenario (every key but the components' ``type`` and ``ports`` optiona
     area = { t = [0.0, 0.1], a = [0.0, 1e-5] }
 
 The component types, their ports and parameters are one table, :data:`ehpy.components.COMPONENTS`.
-Mechanical nodes (a cylinder's ``rod``, a mass's ``body``) are the names mechanical ports join;
-a ``mass`` (or a ``rod``) on each carries its states. A hydraulic node without volume whose
-components bring none (no cylinder chamber, no spring-piston) is algebraic: its pressure solves
+Mechanical nodes (a cylinder's ``rod``, a mass's ``body``, a motor's ``shaft``) are the names
+mechanical ports join; a ``mass`` (or a ``rod``) on each translational one and an ``inertia`` on
+each rotational one carries its states. A hydraulic node without volume whose components bring
+none (no cylinder chamber, no spring-piston, no line end) is algebraic: its pressure solves
 the flow balance at every evaluation.
 
 The front validates the scenario, compiles it to a plan (a plain dict: nodes, mechanical nodes,
@@ -26,7 +27,9 @@ components with node indices, numbers and signals) and hands that to the core
 Signals: ``p_<node>`` (every hydraulic node), ``x_<m>``, ``v_<m>`` (every translational mechanical
 node), then each component's own (:data:`ehpy.components.COMPONENTS`): ``q_<component>`` (two-port
 flows, positive from the first port to the second), ``q_<valve>_A``, ``q_<valve>_B``, ``xv_<valve>``,
-``u_<valve>``, a spring-piston's ``x_``, an actuator's ``x3_``, a rod's ``z_``, ``theta_``, …. Metrics (over t ≥ t_skip, on the
+``u_<valve>``, a spring-piston's ``x_``, an actuator's ``x3_``, a rod's ``z_``, ``theta_``, an
+accumulator's ``vf_``, a compensated pump's ``d_``, …; ``theta_<m>``, ``omega_<m>`` for a
+rotational node. Metrics (over t ≥ t_skip, on the
 saved samples): ``status``, ``t_stop``, ``max_p_<node>``, ``min_p_<node>``, ``final_p_<node>``,
 ``max_x_<m>``, ``min_x_<m>``, ``final_x_<m>``, ``max_abs_v_<m>``.
 """
@@ -58,7 +61,7 @@ FLUID: dict[str, Any] = {"beta_e": Num(1.8e9, gt=0), "rho": Num(840.0, gt=0), "p
 SIM: dict[str, Any] = {
     "t_end": Num(0.1, gt=0), "dt": Num(1e-5, gt=0), "method": Text("rk4", ("euler", "rk4")),
     "save_every": Num(10, gt=0, integer=True), "t_skip": Num(0.0, ge=0),
-    # default: -0.05 and 1.05 × the highest fixed or initial pressure (none > 0: no bound)
+    # default: -0.05 and 1.05 × the highest fixed, initial or set pressure (none > 0: no bound)
     "p_min": Num(-math.inf, neg_inf=True, inf=True), "p_max": Num(math.inf, inf=True, neg_inf=True),
     "force": Bool(False),
 }
@@ -228,12 +231,19 @@ def resolve(data: Mapping[str, Any], source: str) -> dict[str, Any]:
         if not who:
             others = [x for x in mech if x != m]
             hint = _suggest(m, others)
-            raise ScenarioError(source, "network", m, f"mechanical node {m} has no body: join a mass to it "
-                                f'([network.NAME] type = "mass", ports = {{ body = "{m}" }})'
+            body = ("an inertia", "inertia", "shaft") if mech[m] == ROTATION else ("a mass", "mass", "body")
+            raise ScenarioError(source, "network", m, f"mechanical node {m} has no body: join {body[0]} to it "
+                                f'([network.NAME] type = "{body[1]}", ports = {{ {body[2]} = "{m}" }})'
                                 + (f" or fix a misspelt node name{hint}" if hint else ""))
         if len(who) > 1:
             raise ScenarioError(source, f"network.{who[1]}.ports", m, f"mechanical node {m} already has its body "
-                                f"({who[0]}); one mass or rod end per mechanical node")
+                                f"({who[0]}); one mass, inertia or rod end per mechanical node")
+    for name, d in out["network"].items():
+        if d["type"] == "accumulator":
+            n = d["ports"]["p"]
+            if "pressure" not in hyd[n] and not hyd[n]["volume"] > 0:
+                raise ScenarioError(source, f"node.{n}.volume", hyd[n]["volume"], f"an accumulator ({name}) empties "
+                                    f"below its precharge, so node {n} needs a volume > 0 of its own")
     _check_determined(out, source)
     _check_names(out, source)
     _check_sim(out, source, "p_min" in raw_sim if isinstance(raw_sim, dict) else False,
@@ -301,14 +311,86 @@ def _check_sim(r: dict[str, Any], source: str, has_min: bool, has_max: bool) -> 
             if bad is not None:
                 raise ScenarioError(source, f"{key}.t", bad,
                                     f"breakpoint not on the time grid i·dt (dt = {dt!r}); move it or change sim.dt")
-    highest = max([x for key, sig in _signals_of(r) if key.startswith("node.") for x in _signal_values(sig)]
-                  + [d["p0"] for d in r["node"].values() if "p0" in d] + [0.0])
+    lo, hi = default_range(_highest(r, {}))
     if not has_min:
-        sim["p_min"] = -RANGE_MARGIN * highest if highest > 0 else -math.inf
+        sim["p_min"] = lo
     if not has_max:
-        sim["p_max"] = (1 + RANGE_MARGIN) * highest if highest > 0 else math.inf
+        sim["p_max"] = hi
     if not sim["p_min"] < sim["p_max"]:
         raise ScenarioError(source, "sim.p_max", sim["p_max"], f"must be above sim.p_min = {sim['p_min']!r}")
+
+
+def _range_keys(r: Mapping[str, Any]) -> dict[str, float]:
+    """The batch keys the default pressure range depends on, with their values: every initial
+    pressure and every set pressure (a relief's p_full, a compensated pump's p_set)."""
+    out = {f"node.{n}.p0": float(d["p0"]) for n, d in r["node"].items() if "p0" in d}
+    for c, d in r["network"].items():
+        out.update({f"network.{c}.{k}": float(d[k]) for k in COMPONENTS[d["type"]].sets})
+    return out
+
+
+def _highest(r: Mapping[str, Any], changed: Mapping[str, float]) -> float:
+    """The highest fixed, initial or set pressure, with `changed` over the scenario's values."""
+    fixed = [x for key, sig in _signals_of(r) if key.startswith("node.") for x in _signal_values(sig)]
+    return max(fixed + [float(changed.get(k, v)) for k, v in _range_keys(r).items()] + [0.0])
+
+
+def default_range(highest: float) -> tuple[float, float]:
+    """The default [sim.p_min, sim.p_max] of a network whose highest pressure is `highest`."""
+    if highest > 0:
+        return -RANGE_MARGIN * highest, (1 + RANGE_MARGIN) * highest
+    return -math.inf, math.inf
+
+
+def _row_ranges(sc: Scenario, keys: list[str], values: np.ndarray) -> np.ndarray | None:
+    """(n, 2) default pressure range of each batch row, as each run alone would get it, or None
+    when every row has the scenario's own (the range is given, or no key it depends on varies)."""
+    raw_sim = sc.raw.get("sim", {})
+    given = [k for k in ("p_min", "p_max") if isinstance(raw_sim, dict) and k in raw_sim]
+    deps = _range_keys(sc.resolved)
+    cols = [j for j, k in enumerate(keys) if k in deps]
+    if len(given) == 2 or not cols:
+        return None
+    sim = sc.resolved["sim"]
+    # the highest pressure of the keys that stay, then of each row's varied ones
+    rest = _highest(sc.resolved, {keys[j]: -math.inf for j in cols})
+    highest = np.maximum(rest, np.max(values[:, cols], axis=1))
+    has = highest > 0
+    lo = np.where(has, -RANGE_MARGIN * highest, -math.inf)
+    hi = np.where(has, (1 + RANGE_MARGIN) * highest, math.inf)
+    if "p_min" in given:
+        lo[:] = sim["p_min"]
+    if "p_max" in given:
+        hi[:] = sim["p_max"]
+    return np.column_stack([lo, hi])
+
+
+def _batch_by_range(plan: dict[str, Any], keys: list[str], values: np.ndarray, threads: int,
+                    ranges: np.ndarray | None) -> dict[str, Any]:
+    """The core's batch, one call per distinct pressure range of the rows (the plan's range is
+    one pair), its outputs put back in row order."""
+    run = _core_fn("network_batch")
+    if ranges is None or len(values) == 0:
+        return dict(run(plan, keys, values, threads))
+    pairs, which = np.unique(ranges, axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    n = len(values)
+    out: dict[str, Any] = {}
+    for g, (lo, hi) in enumerate(pairs):
+        rows = np.flatnonzero(which == g)
+        part = dict(plan, sim={**plan["sim"], "p_min": float(lo), "p_max": float(hi)})
+        o = run(part, keys, np.ascontiguousarray(values[rows]), threads)
+        if not out:
+            out = {"t": np.asarray(o["t"]), "message": [""] * n,
+                   "signals": {k: np.full((n, *np.asarray(v).shape[1:]), np.nan) for k, v in o["signals"].items()},
+                   "status": np.zeros(n, dtype=np.asarray(o["status"]).dtype), "t_stop": np.full(n, np.nan)}
+        for k, v in o["signals"].items():
+            out["signals"][k][rows] = np.asarray(v)
+        out["status"][rows] = np.asarray(o["status"])
+        out["t_stop"][rows] = np.asarray(o["t_stop"], dtype=np.float64)
+        for i, msg in zip(rows, o["message"]):
+            out["message"][int(i)] = msg
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -427,9 +509,10 @@ def _metrics(resolved: Mapping[str, Any], t: np.ndarray, signals: Mapping[str, n
                 out[:, j] = np.nanmin(a, axis=1)
             elif kind == "max_abs":
                 out[:, j] = np.nanmax(np.abs(a), axis=1)
-            else:  # final: the last valid sample
-                last = np.where(valid.any(axis=1), valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1), 0)
-                out[:, j] = np.where(valid.any(axis=1), a[np.arange(n), last], np.nan)
+            else:  # final: the last valid sample that is a number (a stopped run's sample at t_stop is not)
+                ok = valid & np.isfinite(a)
+                last = np.where(ok.any(axis=1), ok.shape[1] - 1 - np.argmax(ok[:, ::-1], axis=1), 0)
+                out[:, j] = np.where(ok.any(axis=1), a[np.arange(n), last], np.nan)
     return out
 
 
@@ -536,6 +619,15 @@ class NetworkModel(Model):
         if p[0] == "node" and len(p) >= 2 and p[1] not in resolved["node"]:
             raise ScenarioError(source, key, value, "no such node" + (_suggest(p[1], resolved["node"]) or ";")
                                 + " nodes: " + ", ".join(resolved["node"]))
+        if (p[0] == "network" and len(p) == 3 and p[2] == "type" and value in COMPONENTS
+                and isinstance(raw.get("network", {}).get(p[1]), dict)):
+            # a new type keeps the file's parameters: say which the new type lacks, not just the first
+            old = raw["network"][p[1]]
+            lacks = [k for k in old if k not in ("type", "ports") and k not in COMPONENTS[value].params]
+            if lacks:
+                raise ScenarioError(source, key, value, f"{_a(value)} has no parameter {', '.join(lacks)} of the "
+                                    f"{old.get('type')} it replaces; change the type in the file (parameters of "
+                                    f"{_a(value)}: {', '.join(COMPONENTS[value].params)})")
         set_dotted(raw, key, value, source)
 
     def describe(self, resolved: Mapping[str, Any]) -> str:
@@ -579,8 +671,9 @@ class NetworkModel(Model):
         if refused:
             values = values.copy()
             values[list(refused)] = np.nan
-        try:
-            out = _core_fn("network_batch")(plan, keys, values, int(threads or os.cpu_count() or 1))
+        try:  # each row with the default pressure range it would have alone (status 2)
+            out = _batch_by_range(plan, keys, values, int(threads or os.cpu_count() or 1),
+                                  _row_ranges(sc, keys, values))
         except ValueError as e:
             raise ScenarioError(sc.source, "", "", str(e)) from None
         if progress is not None:
@@ -615,6 +708,19 @@ class NetworkModel(Model):
         return {"method": sim["method"], "dt": sim["dt"], "verdict": "ok", "warnings": [], "modes": [],
                 "message": "no step-size estimate for networks (a diverging run ends with status 1)",
                 "limits": {m: (math.inf, None) for m in ("euler", "rk4", "implicit")}}
+
+    def written(self, resolved: Mapping[str, Any]) -> Mapping[str, Any]:
+        # the default pressure range follows the initial and set pressures: written out, an edit of
+        # p0 or a relief's setting would keep the old range (status 2)
+        lo, hi = default_range(_highest(resolved, {}))
+        sim = {k: v for k, v in resolved["sim"].items()
+               if not (k == "p_min" and v == lo) and not (k == "p_max" and v == hi)}
+        return {**resolved, "sim": sim}
+
+    def guidance_batch(self, sc: Scenario, overrides: Mapping[str, np.ndarray], n: int,
+                       threads: int | None) -> tuple[np.ndarray, np.ndarray]:
+        # no estimate (guidance above): every run is "not assessed", never "within its limit"
+        return np.full(n, -1, dtype=np.int8), np.full(n, np.nan)
 
     def key_spec(self, resolved: Mapping[str, Any], key: str) -> Num | None:
         return key_spec(resolved, key)
