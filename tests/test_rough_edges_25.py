@@ -354,7 +354,7 @@ def test_item6_cli_fit_prints_a_line_per_iteration(tmp_path):
     (tmp_path / "rig.toml").write_text("[disturbance]\noffset = 0.0\namplitude = 0.0\n")
     rc, out, err = run("fit", "log.csv", "--scenario", "rig.toml", "--keys", "plant.kv", cwd=tmp_path)
     assert rc == 0, err
-    it = [ln for ln in err.splitlines() if ln.startswith("fit: iteration")]
+    it = [ln for ln in err.splitlines() if ln.startswith("fit: ") and ", iteration " in ln]
     nfev = int(out.split(" evaluations")[0].rsplit(" ", 1)[1])
     assert 1 <= len(it) <= nfev, err
     assert "cost" in it[0] and "plant.kv" in it[0]

@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 from .schema import Num, Sig
 
-__all__ = ["COMPONENTS", "HYDRAULIC", "ROTATION", "TRANSLATION", "Component", "Param", "Port"]
+__all__ = ["COMPONENTS", "HYDRAULIC", "ROTATION", "TRANSLATION", "Component", "Param", "Port", "mech_nodes", "node_kinds"]
 
 HYDRAULIC, TRANSLATION, ROTATION = "hydraulic", "translation", "rotation"
 INF = math.inf
@@ -272,3 +272,30 @@ COMPONENTS: dict[str, Component] = {
          "q0": P("m³/s", "initial flow a → b", 0.0)},
         ("q_{name}",), _line_check, ("segments",), source=lambda v: True),
 }
+
+
+def mech_nodes(resolved: Mapping[str, Any]) -> dict[str, str]:
+    """Mechanical node name -> kind ("translation" | "rotation"), in order of first use."""
+    out: dict[str, str] = {}
+    for d in resolved["network"].values():
+        comp = COMPONENTS[d["type"]]
+        for p, node in d["ports"].items():
+            if comp.ports[p].kind != HYDRAULIC:
+                out.setdefault(node, comp.ports[p].kind)
+    return out
+
+
+def node_kinds(resolved: Mapping[str, Any]) -> dict[str, str]:
+    """Hydraulic node name -> "fixed" | "volume" | "algebraic" (no compliance of its own or its
+    components')."""
+    compliant = set()
+    for d in resolved["network"].values():
+        comp = COMPONENTS[d["type"]]
+        compliant.update(node for p, node in d["ports"].items() if comp.ports[p].compliant)
+    out = {}
+    for n, d in resolved["node"].items():
+        if "pressure" in d:
+            out[n] = "fixed"
+        else:
+            out[n] = "volume" if d["volume"] > 0 or n in compliant else "algebraic"
+    return out

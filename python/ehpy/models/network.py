@@ -46,7 +46,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .. import _core
-from ..components import COMPONENTS, HYDRAULIC, ROTATION, TRANSLATION, Component
+from ..components import COMPONENTS, HYDRAULIC, ROTATION, TRANSLATION, Component, mech_nodes, node_kinds
 from ..errors import ScenarioError
 from ..result import BatchResult, Result
 from ..schema import Bool, Num, Sig, Text, did_you_mean, resolve_section
@@ -403,33 +403,6 @@ def _signal(v: Any) -> dict[str, Any]:
         col = next(k for k in v if k != "t")
         return {"kind": "table", "t": [float(x) for x in v["t"]], "v": [float(x) for x in v[col]]}
     return {"kind": "const", "value": float(v)}
-
-
-def mech_nodes(resolved: Mapping[str, Any]) -> dict[str, str]:
-    """Mechanical node name -> kind ("translation" | "rotation"), in order of first use."""
-    out: dict[str, str] = {}
-    for d in resolved["network"].values():
-        comp = COMPONENTS[d["type"]]
-        for p, node in d["ports"].items():
-            if comp.ports[p].kind != HYDRAULIC:
-                out.setdefault(node, comp.ports[p].kind)
-    return out
-
-
-def node_kinds(resolved: Mapping[str, Any]) -> dict[str, str]:
-    """Hydraulic node name -> "fixed" | "volume" | "algebraic" (no compliance of its own or its
-    components')."""
-    compliant = set()
-    for d in resolved["network"].values():
-        comp = COMPONENTS[d["type"]]
-        compliant.update(node for p, node in d["ports"].items() if comp.ports[p].compliant)
-    out = {}
-    for n, d in resolved["node"].items():
-        if "pressure" in d:
-            out[n] = "fixed"
-        else:
-            out[n] = "volume" if d["volume"] > 0 or n in compliant else "algebraic"
-    return out
 
 
 def compile_plan(resolved: Mapping[str, Any]) -> dict[str, Any]:

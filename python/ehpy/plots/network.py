@@ -13,7 +13,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from ..components import COMPONENTS, HYDRAULIC
+from ..components import COMPONENTS, HYDRAULIC, mech_nodes, node_kinds
 from .base import save
 
 __all__ = ["draw_network", "layout", "plot_network_run"]
@@ -67,7 +67,6 @@ def draw_network(resolved: Mapping[str, Any], path: str | os.PathLike[str], titl
     """The picture of a resolved network: hydraulic nodes (filled: a volume, hollow: algebraic,
     square: a fixed pressure), mechanical nodes (diamonds), components (boxes with their type),
     and one line per port, labelled with the port's name at the component's end."""
-    from ..models.network import mech_nodes, node_kinds
     kinds = dict(node_kinds(resolved))
     kinds.update(mech_nodes(resolved))
     comps = list(resolved["network"])
