@@ -4,6 +4,8 @@
 use crate::servo::servo_config;
 use ehcore::closed_loop::NX;
 use ehcore::solve::guidance::Loop;
+use ehcore::solve::guidance::ServoOptions;
+use ehcore::solve::jacobian::{bare_state, servo_linear};
 use ehcore::solve::linear::{
     closed_loop_rhs, law_at_sample, loop_matrices, plant_rhs, sampled_map, Matrix, STATES,
 };
@@ -128,7 +130,66 @@ fn servo_law(
     Ok((u, rates.to_vec(), used))
 }
 
+/// The loop in measurement form at (t, x) with u held and load force d, differentiated in the
+/// core (ehcore::solve::jacobian): a dict with the plant's and the observers' state names and
+/// the matrices a, bu, bd, cm, km, ko, kr, gm, go, gr.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn servo_linearization<'py>(
+    py: Python<'py>,
+    numbers: &Bound<'py, PyDict>,
+    texts: &Bound<'py, PyDict>,
+    tables: &Bound<'py, PyDict>,
+    t: f64,
+    x: Vec<f64>,
+    u: f64,
+    d: f64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let c = servo_config(numbers, texts, tables)?;
+    let l = servo_linear(&c, t, &state(x)?, u, d);
+    let out = PyDict::new(py);
+    let names = |v: &[usize]| v.iter().map(|&i| STATES[i]).collect::<Vec<_>>();
+    out.set_item("plant", names(&l.plant))?;
+    out.set_item("obs", names(&l.obs))?;
+    for (k, m) in [
+        ("a", &l.a),
+        ("bu", &l.bu),
+        ("bd", &l.bd),
+        ("cm", &l.cm),
+        ("km", &l.km),
+        ("ko", &l.ko),
+        ("kr", &l.kr),
+        ("gm", &l.gm),
+        ("go", &l.go),
+        ("gr", &l.gr),
+    ] {
+        out.set_item(k, to_numpy(py, m))?;
+    }
+    Ok(out)
+}
+
+/// (x3, xv, u, state): the step-size guidance's operating point (load pressure, spool opening,
+/// the held u that opens it) and the closed loop's state there (SERVO_STATES order); with `x3`
+/// and `xv` given, the state at those instead.
+#[pyfunction]
+#[pyo3(signature = (numbers, texts, tables, x3=None, xv=None))]
+fn servo_operating_point(
+    numbers: &Bound<'_, PyDict>,
+    texts: &Bound<'_, PyDict>,
+    tables: &Bound<'_, PyDict>,
+    x3: Option<f64>,
+    xv: Option<f64>,
+) -> PyResult<(f64, f64, f64, Vec<f64>)> {
+    let c = servo_config(numbers, texts, tables)?;
+    let o = ServoOptions::from_config(&c);
+    let (x3, xv) = (x3.unwrap_or(o.x3), xv.unwrap_or(o.xv));
+    let (x, u) = bare_state(&c, x3, xv);
+    Ok((x3, xv, u, x.to_vec()))
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(servo_linearization, m)?)?;
+    m.add_function(wrap_pyfunction!(servo_operating_point, m)?)?;
     m.add("SERVO_STATES", STATES.to_vec())?;
     m.add_function(wrap_pyfunction!(servo_loop_matrices, m)?)?;
     m.add_function(wrap_pyfunction!(servo_sampled_map, m)?)?;

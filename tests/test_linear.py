@@ -189,7 +189,10 @@ def test_lab_effects_left_out_of_the_linear_model_are_said():
     assert r.returncode == 0 and "stable" in r.stdout and "phase margin -" in r.stdout
     assert "note: a negative margin beside stable poles" in r.stdout
     r = _cli("linearize", "lab-servo", "--loop", "plant", "--set", "sim.t_end=0.1", "--set", "sim.t_skip=0")
-    assert r.returncode == 0 and "note: not in the linear model" in r.stdout and "warning" not in r.stderr
+    # the run to `at` warns of lab-servo's sampled loop (it rings by design, docs/numerics.md);
+    # the notes are printed, not warned
+    other = [ln for ln in r.stderr.splitlines() if "the sampled loop" not in ln]
+    assert r.returncode == 0 and "note: not in the linear model" in r.stdout and "warning" not in "\n".join(other)
 
 
 @pytest.mark.parametrize("kw", [{"controller.kind": "pid"},

@@ -1,6 +1,6 @@
 """`ehpy stability` on a lab plant with a sampled law also reports the sampled loop with the
-servo valve, the two chambers and the DSP's delay (docs/linear.md), which the guidance's own
-check leaves out; on the paper's plant it says nothing more."""
+servo valve, the two chambers and the DSP's delay at the run's start (docs/linear.md), beside the
+guidance's check of the same loop at its own operating point; on the paper's plant it says nothing more."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ def test_lab_servo_stability_reports_the_lab_sampled_loop():
     import ehpy
     p = ehpy_cli("stability", "lab-servo")
     assert p.returncode in (0, 3), p.stderr
-    m = re.search(r"with them \(linearised at t = 0 s.*\): spectral radius ([\d.]+) \((\w+)\), dominant pole at (\d+) Hz",
+    m = re.search(r"at the run's start \(linearised at t = 0 s.*\): spectral radius ([\d.]+) \((\w+)\), dominant pole at (\d+) Hz",
                   p.stdout)
     assert m, p.stdout
     r, verdict, f = float(m.group(1)), m.group(2), float(m.group(3))
@@ -38,4 +38,4 @@ def test_lab_servo_stability_reports_the_lab_sampled_loop():
 
 def test_paper_stability_has_no_lab_line():
     p = ehpy_cli("stability", "paper")
-    assert "with them (linearised" not in p.stdout
+    assert "at the run's start (linearised" not in p.stdout

@@ -27,7 +27,9 @@ __all__ = [
     "servo_guidance",
     "servo_guidance_batch",
     "servo_law",
+    "servo_linearization",
     "servo_loop_matrices",
+    "servo_operating_point",
     "servo_plant_rhs",
     "servo_rhs",
     "servo_sampled_map",
@@ -167,6 +169,25 @@ def servo_law(
     meas: tuple[float, float, float],
     refs: tuple[float, float, float, float] | None = None,
 ) -> tuple[float, list[float], list[float]]: ...
+# the loop in measurement form at (t, x), u held, load force d, differentiated in the core:
+# {"plant": names, "obs": names, "a", "bu", "bd", "cm", "km", "ko", "kr", "gm", "go", "gr": arrays}
+def servo_linearization(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    t: float,
+    x: list[float],
+    u: float,
+    d: float,
+) -> dict[str, Any]: ...
+# (x3, xv, u, state) of the step-size guidance's operating point (or at the given x3, xv)
+def servo_operating_point(
+    numbers: dict[str, float],
+    texts: dict[str, str],
+    tables: dict[str, tuple[list[float], list[float]]],
+    x3: float | None = None,
+    xv: float | None = None,
+) -> tuple[float, float, float, list[float]]: ...
 
 LAW_MEAS: list[str]
 LAW_REFS: list[str]

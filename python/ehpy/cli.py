@@ -216,15 +216,16 @@ def cmd_stability(args: argparse.Namespace) -> int:
 
 
 def _lab_sampled_lines(sc) -> list[str]:  # type: ignore[no-untyped-def]
-    """The sampled loop with the lab plant's effects (docs/linear.md), which the guidance's
-    check leaves out: the closed loop linearised at t = 0 with the two chambers, the servo
-    valve and the DSP's delay; said, not enforced."""
+    """The sampled loop with the lab plant's effects (docs/linear.md) at the run's start: the
+    guidance checks the same loop (the core's one Jacobian) at its own operating point, the mean
+    load and the reference's peak velocity; said, not enforced."""
     sim, p = sc.resolved["sim"], sc.resolved["plant"]
     lab = (p["cylinder"] == "two-chamber" or p["valve_wn"] > 0 or p["fc"] > 0 or p["fs"] > 0
            or sim.get("delay", 0) > 0)
     if not lab or sim.get("control_period", 0.0) <= 0 or sc.resolved["controller"]["kind"] == "none":
         return []
-    head = "the check above uses the load-pressure plant without the servo valve's dynamics or sim.delay"
+    head = ("the sampled loop above is at the mean load and the reference's peak velocity, with the servo "
+            "valve, the chambers and sim.delay")
     try:
         import warnings
 
@@ -243,7 +244,7 @@ def _lab_sampled_lines(sc) -> list[str]:  # type: ignore[no-untyped-def]
     verdict = "stable" if r < 1 else "UNSTABLE"
     name = sc.source.removeprefix("builtin:")
     return [head + ";",
-            (f"with them (linearised at t = 0 s, docs/linear.md): spectral radius {r:.4f} ({verdict}), "
+            (f"at the run's start (linearised at t = 0 s, docs/linear.md): spectral radius {r:.4f} ({verdict}), "
              f"dominant pole at {f:.0f} Hz; see `ehpy linearize {name} --loop closed --at T`")]
 
 

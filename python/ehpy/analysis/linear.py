@@ -306,16 +306,9 @@ def lab_plant(sc: Scenario) -> bool:
 
 
 def _bare_point(sc: Scenario, x3: float, xv: float, u: float) -> OperatingPoint:
-    """An operating point from (x3, xv, u) alone: at rest at x1 = 0, the chambers about Ps/2."""
-    p = sc.resolved["plant"]
-    x = np.zeros(len(_IX))
-    x[_IX["xv"]] = xv
-    if p["cylinder"] == "two-chamber":
-        aa, ab = _areas(p)
-        pb = 0.5 * (p["ps"] + p["pt"])
-        x[_IX["pb"]], x[_IX["x3"]] = pb, x3 + ab / aa * pb
-    else:
-        x[_IX["x3"]] = x3
+    """An operating point from (x3, xv, u) alone, the state the core's step-size guidance
+    linearises at (``_core.servo_operating_point``): at rest at x1 = 0, the chambers about Ps/2."""
+    _, _, _, x = _core.servo_operating_point(*sc.core_args(), x3, xv)
     return OperatingPoint(0.0, x3, xv, u, state=tuple(float(v) for v in x))
 
 
@@ -362,30 +355,24 @@ def _plant_layout(sc: Scenario) -> tuple[list[str], list[int], np.ndarray]:
     return names, [_IX[c] for c in core], np.array(scale)
 
 
+def _linearization(sc: Scenario, op: OperatingPoint) -> dict[str, Any]:
+    """The loop in measurement form at ``op``, differentiated in the core (the one Jacobian the
+    step-size guidance uses too): central differences of its own plant and law, v̂ = x2 for
+    Levant's differentiator and the friction's stick left out at rest."""
+    return _core.servo_linearization(*sc.core_args(), op.t, list(op.state), op.u, op.d)
+
+
 def plant_fd(sc: Scenario, op: OperatingPoint) -> tuple[Matrices, np.ndarray, np.ndarray]:
     """A lab plant (u held) linearised at ``op`` by central differences of the core's own
-    right-hand side (``_core.servo_plant_rhs``): (the plant's matrices, ∂f/∂d, and the map from
+    right-hand side (``_core.servo_linearization``): (the plant's matrices, ∂f/∂d, and the map from
     its states to what the law measures, :data:`MEAS`). States x1, x2, then pa, pb (two
     chambers) or x3, then xv (spool lag) or xv, xvd (second-order valve); outputs y, x3 (the
     load pressure the law sees) and xv where the spool is a state."""
-    fsc = _fd_scenario(sc, op)
-    args = fsc.core_args()
     p = sc.resolved["plant"]
-    names, idx, scale = _plant_layout(sc)
-    x = np.array(op.state)
-    z0 = x[idx]
-
-    def f(z: np.ndarray, u: float, d: float) -> np.ndarray:
-        xx = x.copy()
-        xx[idx] = z
-        return np.array(_core.servo_plant_rhs(*args, op.t, list(xx), u, d))[idx]
-
-    steps = 1e-6 * np.maximum(np.abs(z0), scale)
-    a = _jacobian(lambda z: f(z, op.u, op.d), z0, steps)
-    hu, hd = 1e-6 * max(abs(op.u), 1.0), 1e-6 * max(abs(op.d), 100.0)
-    bu = np.zeros(len(names)) if _saturated(sc, op.u) else \
-        (f(z0, op.u + hu, op.d) - f(z0, op.u - hu, op.d)) / (2.0 * hu)
-    bd = (f(z0, op.u, op.d + hd) - f(z0, op.u, op.d - hd)) / (2.0 * hd)
+    names, idx, _ = _plant_layout(sc)
+    lin = _linearization(sc, op)
+    assert [_IX[c] for c in lin["plant"]] == idx
+    a, bu, bd = lin["a"], lin["bu"][:, 0], lin["bd"][:, 0]
     n = len(names)
     cm = np.zeros((3, n))
     cm[0, 0], cm[2, 1] = 1.0, 1.0
@@ -434,30 +421,11 @@ def _observer_names(sc: Scenario) -> list[str]:
 
 def law_fd(sc: Scenario, op: OperatingPoint) -> tuple[np.ndarray, ...]:
     """The scenario's law at ``op`` by central differences of the core's own law
-    (``_core.servo_law``): (km, ko, kr, gm, go, gr) of :class:`LawModel`."""
-    fsc = _fd_scenario(sc, op)
-    args = fsc.core_args()
-    p = sc.resolved["plant"]
-    obs = _observer_names(sc)
-    oidx = [_IX[o] for o in obs]
-    x = np.array(op.state)
-    meas0 = np.array([op.x1, op.x3, op.x2])
-    _, _, r0 = _core.servo_law(*args, op.t, list(x), (op.x1, op.x3, op.x2))
-    oscale = {"p": 1e3, "r": p["ps"], "pd": 1e-3, "pi": 1e-3}
-    z0 = np.concatenate([meas0, x[oidx], r0])
-    scale = np.concatenate([[1e-2, p["ps"], 1e-2], [oscale[o] for o in obs], [1e-2, 1e-1, 1.0, 10.0]])
-    nm, no = 3, len(obs)
-
-    def g(z: np.ndarray) -> np.ndarray:
-        xx = x.copy()
-        xx[oidx] = z[nm:nm + no]
-        m, r = z[:nm], z[nm + no:]
-        u, rates, _ = _core.servo_law(*args, op.t, list(xx), (m[0], m[1], m[2]), (r[0], r[1], r[2], r[3]))
-        return np.concatenate([[u], np.array(rates)[oidx]])
-
-    j = _jacobian(g, z0, 1e-6 * np.maximum(np.abs(z0), scale))
-    km, ko, kr = j[0, :nm], j[0, nm:nm + no], j[0, nm + no:]
-    gm, go, gr = j[1:, :nm], j[1:, nm:nm + no], j[1:, nm + no:]
+    (``_core.servo_linearization``): (km, ko, kr, gm, go, gr) of :class:`LawModel`."""
+    lin = _linearization(sc, op)
+    assert list(lin["obs"]) == _observer_names(sc)
+    km, ko, kr = lin["km"][0], lin["ko"][0], lin["kr"][0]
+    gm, go, gr = lin["gm"], lin["go"], lin["gr"]
     return km, ko, kr, gm, go, gr
 
 

@@ -4,5 +4,6 @@
 
 pub mod explicit;
 pub mod guidance;
+pub mod jacobian;
 pub mod linear;
 pub mod sdirk;

@@ -1,11 +1,15 @@
 //! The sampled-data loop: the law held over a control period T while the plant runs, the
 //! observers by Euler at T; its one-period map and the largest period that keeps it stable; and
-//! the servo's verdict ([`servo_guidance`]), the continuous modes joined with that check.
+//! the servo's verdict ([`servo_guidance`]), the continuous modes joined with that check. The
+//! verdict's map for a lab loop is [`crate::solve::jacobian::sampled_map`] (the core's one
+//! Jacobian, which `ehpy.linearize` reads too); the closed form here ([`sampled_loop_map`], the
+//! load-pressure plant only) is its test oracle and still the load-pressure plant's map.
 
 use super::eigen::{balance, balanced_eigenvalues};
 use super::servo::{lab_modes, servo_loop_matrix, servo_modes, Loop, ServoOptions};
 use super::{assess, Guidance, Verdict};
-use crate::config::{Gains, Model, Plant, ServoConfig};
+use crate::config::{ControllerKind, Cylinder, Gains, Model, Plant, ServoConfig};
+use crate::solve::jacobian::{self, spectral_radius, ServoLinear};
 use nalgebra::DMatrix;
 
 /// The sampled-data loop over one control period T (docs/numerics.md): u_k is the law, linearised, at
@@ -105,20 +109,6 @@ fn drop_unused_states(mut m: DMatrix<f64>) -> DMatrix<f64> {
 pub(crate) const SCAN_FROM: f64 = 1e-3;
 pub(crate) const STEP: f64 = 1.02;
 
-/// The largest period up to `t` below which the sampled loop is stable all the way down (a log
-/// scan), or None when even the shortest period scanned is unstable.
-pub(crate) fn largest_stable_period(
-    plant: &Plant,
-    model: &Model,
-    g: &Gains,
-    o: &ServoOptions,
-    t: f64,
-) -> Option<f64> {
-    scan_up(t, |tt| {
-        sampled_loop_radius(plant, model, g, o, tt).is_some_and(|r| r < 1.0)
-    })
-}
-
 /// The largest period up to `t` below which `stable` holds all the way down (a log scan from
 /// t·SCAN_FROM), or None when it fails at the shortest period.
 fn scan_up(t: f64, stable: impl Fn(f64) -> bool) -> Option<f64> {
@@ -135,7 +125,7 @@ fn scan_up(t: f64, stable: impl Fn(f64) -> bool) -> Option<f64> {
 }
 
 /// Modes and verdict for a servo run as configured; a sampled law is also checked as the
-/// sampled-data loop it is ([`sampled_loop_radius`]).
+/// sampled-data loop it is ([`loop_radius`]).
 pub fn servo_guidance(c: &ServoConfig) -> Guidance {
     let o = ServoOptions::from_config(c);
     let mut modes = servo_modes(&c.plant, &c.model, &c.gains, &o);
@@ -143,8 +133,8 @@ pub fn servo_guidance(c: &ServoConfig) -> Guidance {
     modes.sort_by(|a, b| b.magnitude().total_cmp(&a.magnitude()));
     let mut g = assess(modes, c.sim.method, c.sim.dt);
     let t = o.control_period;
-    if let Some(rho) = sampled_loop_radius(&c.plant, &c.model, &c.gains, &o, t) {
-        let safe = largest_stable_period(&c.plant, &c.model, &c.gains, &o, t);
+    let sampled = if t > 0.0 { loop_radius(c, &o, t) } else { None };
+    if let Some((rho, safe)) = sampled {
         g.sampled_loop = Some((rho, safe));
         // stable at t but not at some shorter period: an island between resonances of the
         // held plant, which the nonlinear loop does not keep
@@ -174,9 +164,94 @@ pub fn servo_guidance(c: &ServoConfig) -> Guidance {
                     "control_period = {t:.1e}: the sampled loop (the plant over one period with u held, the law and observers updated once a period) {what}; {fix}"
                 ),
             );
-            g.verdict = Verdict::Unstable;
+            // the lab effects' own divergence is said, not refused: the built-in lab-servo
+            // rings at its ~260 Hz limit cycle by design (docs/numerics.md)
+            let core_holds = !island
+                && lab_loop(c)
+                && loop_radius(&load_pressure_core(c), &o, t).is_none_or(|(r, _)| r < 1.0);
+            if core_holds {
+                g.warnings[0].push_str(
+                    " (with the lab plant's servo valve, chambers, friction and delay; the load-pressure plant alone is stable here, so the run is not refused: expect it to ring)",
+                );
+                if g.verdict == Verdict::Ok {
+                    g.verdict = Verdict::Inaccurate;
+                }
+            } else {
+                g.verdict = Verdict::Unstable;
+            }
             g.message = g.warnings.join("; ");
         }
     }
     g
+}
+
+/// The sampled loop's spectral radius at period `t` and the largest period below which it is
+/// stable all the way down, at the guidance's operating point; None when nothing sampled feeds
+/// back. A lab loop ([`lab_loop`]) from the core's one Jacobian, the one `ehpy.linearize` reads
+/// for it; the load-pressure plant from its closed form, as `ehpy.linearize` does (the two
+/// agree to 1e-7 where the held u is the law's own, `solve/jacobian/tests.rs`).
+fn loop_radius(c: &ServoConfig, o: &ServoOptions, t: f64) -> Option<(f64, Option<f64>)> {
+    if !lab_loop(c) {
+        let rho = sampled_loop_radius(&c.plant, &c.model, &c.gains, o, t)?;
+        return Some((
+            rho,
+            largest_stable_period(&c.plant, &c.model, &c.gains, o, t),
+        ));
+    }
+    let lin = loop_linear(c, o)?;
+    let radius = |tt: f64| spectral_radius(&jacobian::sampled_map(c, &lin, tt));
+    Some((radius(t), scan_up(t, |tt| radius(tt) < 1.0)))
+}
+
+/// The largest period up to `t` below which the closed-form sampled loop is stable all the way
+/// down (a log scan), or None when even the shortest period scanned is unstable.
+pub(crate) fn largest_stable_period(
+    plant: &Plant,
+    model: &Model,
+    g: &Gains,
+    o: &ServoOptions,
+    t: f64,
+) -> Option<f64> {
+    scan_up(t, |tt| {
+        sampled_loop_radius(plant, model, g, o, tt).is_some_and(|r| r < 1.0)
+    })
+}
+
+/// Whether the loop has what the paper's load-pressure plant leaves out: two chambers, a
+/// second-order spool, friction or the DSP's delay.
+pub fn lab_loop(c: &ServoConfig) -> bool {
+    let p = &c.plant;
+    c.structure.cylinder == Cylinder::TwoChamber
+        || p.valve_wn > 0.0
+        || p.fc > 0.0
+        || p.fs > 0.0
+        || c.structure.delay > 0
+}
+
+/// The configuration without the lab effects of [`lab_loop`]: the load-pressure plant on the
+/// same parameters (plant.ap, vt, ctl), a static valve, no friction, no delay.
+fn load_pressure_core(c: &ServoConfig) -> ServoConfig {
+    let mut c = c.clone();
+    c.structure.cylinder = Cylinder::LoadPressure;
+    c.structure.delay = 0;
+    c.plant.valve_wn = 0.0;
+    c.plant.fc = 0.0;
+    c.plant.fs = 0.0;
+    c
+}
+
+/// The loop in measurement form at the guidance's operating point
+/// ([`jacobian::bare_state`]), or None when nothing sampled feeds back (no law, or u at its
+/// limit there).
+pub fn loop_linear(c: &ServoConfig, o: &ServoOptions) -> Option<ServoLinear> {
+    if c.structure.controller == ControllerKind::None {
+        return None;
+    }
+    let (x, u) = jacobian::bare_state(c, o.x3, o.xv);
+    if u.abs() >= c.plant.u_max {
+        return None;
+    }
+    let lin = jacobian::servo_linear(c, 0.0, &x, u, 0.0);
+    let finite = lin.a.iter().chain(lin.km.iter()).all(|v| v.is_finite());
+    finite.then_some(lin)
 }
