@@ -4,14 +4,15 @@
 //! the right-hand side is generic over the lane type `V<L>` but not over the scalar (its
 //! tables, clamps and `sat` are written for f64), and every plant and law then stays written
 //! once. The step 1e-6·max(|x|, typical) sits near the optimum ε^(1/3) of a central
-//! difference (truncation O(h²) against round-off O(ε/h)): ~1e-10 relative on a smooth term.
+//! difference (truncation O(h²) against round-off O(ε/h)); the round-off of the large sums a
+//! term sits in leaves ~1e-8 relative on the paper's plant (solve/jacobian/tests.rs).
 //!
-//! [`servo_linear`] is the loop in measurement form at a state (the plant x' = A·x + bu·u +
-//! bd·d, what the law reads m = cm·x, the law u = km·m + ko·o + kr·r and its observers o' = gm·m
-//! + go·o + gr·r); [`sampled_map`] the sampled-data loop over one control period built from it
-//! (the plant by zero-order hold, the law at the samples, the observers by Euler, the DSP's
-//! delay as past samples), as the runs advance it. The step-size guidance and the Python
-//! `ehpy.linearize` both take their matrices from here.
+//! [`servo_linear`] is the loop in measurement form at a state: the plant x' = A·x + bu·u +
+//! bd·d, what the law reads m = cm·x, the law u = km·m + ko·o + kr·r and its observers
+//! o' = gm·m + go·o + gr·r. [`sampled_map`] is the sampled-data loop over one control period
+//! built from it (the plant by zero-order hold, the law at the samples, the observers by Euler,
+//! the DSP's delay as past samples), as the runs advance it. The step-size guidance and the
+//! Python `ehpy.linearize` both take a lab loop's matrices from here.
 
 use super::guidance::eigen::{balance, balanced_eigenvalues};
 use super::linear::{law_at_sample, plant_rhs};

@@ -61,7 +61,8 @@ fn held_plant_is_the_closed_form() {
     let (_, held) = servo_loop_matrix(&c.plant, &c.model, &c.gains, &o);
     assert_eq!(l.plant, [ix::X1, ix::X2, ix::X3]);
     let e = rel_rows(&l.a, &held);
-    assert!(e < 1e-7, "held plant: {e:e}\n{}\n{held}", l.a);
+    // measured 4.1e-9 (row-relative)
+    assert!(e < 4e-8, "held plant: {e:e}\n{}\n{held}", l.a);
     // bu = (4βe/Vt)·Kq·kv, bd = −1/m
     let p = &c.plant;
     let (kq, _) = crate::model::valve::coefficients(p, o.x3, o.xv);
@@ -85,7 +86,8 @@ fn continuous_loop_is_the_closed_form() {
         let (_, cf) = servo_loop_matrix(&c.plant, &c.model, &c.gains, &o);
         assert_eq!(m.shape(), cf.shape(), "{kind:?}");
         let e = rel_rows(&m, &cf);
-        assert!(e < 1e-6, "{kind:?}: {e:e}\n{m}\n{cf}");
+        // measured 4.1e-9 for each law
+        assert!(e < 4e-8, "{kind:?}: {e:e}\n{m}\n{cf}");
     }
 }
 
