@@ -149,7 +149,7 @@ fn pump_fed_plant_is_the_closed_form_at_its_supply_pressure() {
         rest.abs() < 1e-6 * ps * c.pump.beta / c.pump.vs,
         "ṗs = {rest:e}"
     );
-    let mut at_ps = c.plant.clone();
+    let mut at_ps = c.plant;
     at_ps.ps = ps;
     let (_, held) = servo_loop_matrix(&at_ps, &c.model, &c.gains, &o);
     let a3 = l.a.view((0, 0), (3, 3)).into_owned();
