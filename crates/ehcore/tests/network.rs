@@ -537,3 +537,29 @@ fn refusals_are_one_line() {
     );
     assert!(Network::new(&p).err().unwrap().contains("grid"));
 }
+
+#[test]
+fn the_closed_form_node_equals_the_newton_solve() {
+    // hydcyl's pump node (flow source, leakage, one valve-and-line branch) is solved in closed
+    // form; the general Newton iteration on the same network must give the same run
+    let p = circuit_network(&CircuitConfig::default());
+    let net = Network::new(&p).unwrap();
+    assert_eq!(net.closed_form(), vec!["P".to_string()]);
+    let mut general = Network::new(&p).unwrap();
+    general.solve_generally();
+    assert!(general.closed_form().is_empty());
+    let cancel = AtomicBool::new(false);
+    let (_, a, ea) = net.run_one(&cancel);
+    let (_, b, eb) = general.run_one(&cancel);
+    assert_eq!((ea.status, eb.status), (0, 0));
+    let nt = a.len() / net.signals.len();
+    for (s, name) in net.signals.iter().enumerate() {
+        let (x, y) = (&a[s * nt..(s + 1) * nt], &b[s * nt..(s + 1) * nt]);
+        let scale = y.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
+        let err = x.iter().zip(y).fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
+        assert!(err <= 1e-12 * scale, "{name}: {:.2e} of scale", err / scale);
+    }
+    // four branches at the pump node: Newton
+    let four = Network::new(&circuit_network(&CircuitConfig::hydcyl4())).unwrap();
+    assert!(four.closed_form().is_empty());
+}

@@ -101,27 +101,27 @@ pub fn solve(lo: f64, hi: f64, p0: f64, g: impl Fn(f64) -> (f64, f64)) -> (f64, 
     (r.p, r.it)
 }
 
-/// Expansions of the bracket search before giving up (the width grows 4× each: 1 Pa to 1e36 Pa).
+/// One-sided steps of the bracket search before giving up (past the fourth each doubles).
 const MAX_EXPAND: u32 = 60;
 
 #[derive(Clone, Copy, Debug)]
 enum Phase {
     /// the warm start's value is awaited
     Start,
-    /// a trial on side `up` (true: above the known end) is awaited
+    /// a trial on side `up` (true: above the known end) is awaited, after `n` one-sided steps
     Expand {
         up: bool,
         known: f64,
-        width: f64,
         n: u32,
     },
     Refine(Root),
 }
 
-/// An algebraic node's pressure from a warm start (the previous evaluation's root): first a
-/// bracket (a trial two Newton steps beyond the start, then widening 4× a time), then [`Root`]
-/// from the trial that closed the bracket. The root is NaN when no bracket is found (no
-/// pressure balances the node's flows).
+/// An algebraic node's pressure from a warm start (the previous evaluation's root): Newton
+/// steps from the start until one crosses the root (a bracket) or is below rounding; a run of
+/// steps that stay on one side grows (doubling past the fourth), so a root far away is reached
+/// too; then [`Root`] inside the bracket. The root is NaN when no bracket is found (no pressure
+/// balances the node's flows).
 #[derive(Clone, Copy, Debug)]
 pub struct Bracketed {
     phase: Phase,
@@ -151,6 +151,36 @@ impl Bracketed {
         }
     }
 
+    /// The one-sided step from p: Newton's, boosted after four, or a width when g' = 0.
+    #[inline]
+    fn step(&mut self, g: f64, dg: f64, known: f64, n: u32) {
+        let p = self.p;
+        let newton = if dg > 0.0 {
+            g.abs() / dg
+        } else {
+            f64::INFINITY
+        };
+        if newton <= 4.0 * EPS * p.abs() + 1e-300 {
+            self.p = p - g / dg;
+            self.done = true;
+            return;
+        }
+        let boost = if n > 4 {
+            (2.0f64).powi(n as i32 - 4)
+        } else {
+            1.0
+        };
+        let s = if newton.is_finite() {
+            newton * boost
+        } else {
+            (1e-9 * p.abs()).max(1.0) * 4.0f64.powi(n as i32 + 1)
+        };
+        let up = g < 0.0;
+        let _ = known;
+        self.phase = Phase::Expand { up, known: p, n };
+        self.p = if up { p + s } else { p - s };
+    }
+
     #[inline]
     pub fn feed(&mut self, g: f64, dg: f64) {
         self.it += 1;
@@ -159,34 +189,19 @@ impl Bracketed {
             self.done = true;
             return;
         }
-        match &mut self.phase {
+        match self.phase {
             Phase::Start => {
                 if g == 0.0 {
                     self.done = true;
                     return;
                 }
-                let p = self.p;
-                let newton = if dg > 0.0 { (g / dg).abs() } else { 0.0 };
-                let width = (2.0 * newton).max(1e-9 * p.abs()).max(1.0);
-                let up = g < 0.0;
-                self.phase = Phase::Expand {
-                    up,
-                    known: p,
-                    width,
-                    n: 0,
-                };
-                self.p = if up { p + width } else { p - width };
+                self.step(g, dg, self.p, 0);
             }
-            Phase::Expand {
-                up,
-                known,
-                width,
-                n,
-            } => {
+            Phase::Expand { up, known, n } => {
                 let p = self.p;
-                let closed = if *up { g >= 0.0 } else { g <= 0.0 };
+                let closed = if up { g >= 0.0 } else { g <= 0.0 };
                 if closed {
-                    let (lo, hi) = if *up { (*known, p) } else { (p, *known) };
+                    let (lo, hi) = if up { (known, p) } else { (p, known) };
                     let mut r = Root::new(lo, hi, p);
                     r.feed(g, dg);
                     self.p = r.p;
@@ -194,20 +209,18 @@ impl Bracketed {
                     self.phase = Phase::Refine(r);
                     return;
                 }
-                *n += 1;
-                if *n > MAX_EXPAND {
+                if n + 1 > MAX_EXPAND {
                     self.p = f64::NAN;
                     self.done = true;
                     return;
                 }
-                *known = p;
-                *width *= 4.0;
-                self.p = if *up { p + *width } else { p - *width };
+                self.step(g, dg, known, n + 1);
             }
-            Phase::Refine(r) => {
+            Phase::Refine(mut r) => {
                 r.feed(g, dg);
                 self.p = r.p;
                 self.done = r.done;
+                self.phase = Phase::Refine(r);
             }
         }
     }

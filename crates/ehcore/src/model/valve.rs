@@ -153,14 +153,20 @@ pub fn branch_flow(kq: f64, r: f64, d: f64) -> (f64, f64) {
     (if d < 0.0 { -qa } else { qa }, dq)
 }
 
-/// [`branch_flow`] lane by lane (each lane computes exactly what one run computes).
+/// [`branch_flow`] over lanes, branch-free (the same operations: each lane's result is the
+/// scalar function's, bit for bit, for any kq ≥ 0 and finite d).
 #[inline(always)]
 pub fn branch_flow_lanes<const L: usize>(kq: V<L>, r: V<L>, d: V<L>) -> (V<L>, V<L>) {
-    let (mut q, mut dq) = (V::splat(0.0), V::splat(0.0));
-    for l in 0..L {
-        (q.0[l], dq.0[l]) = branch_flow(kq.0[l], r.0[l], d.0[l]);
-    }
-    (q, dq)
+    let a = d.abs();
+    let rk = r * kq;
+    let qa = 2.0 * kq * a / (rk + (rk * rk + 4.0 * a).sqrt());
+    let k2 = kq * kq;
+    let dq = k2 / (r * k2 + 2.0 * qa);
+    let z = V::splat(0.0);
+    (
+        V::select_pos(kq, qa.mul_sgn(d), z),
+        V::select_pos(kq, dq, z),
+    )
 }
 
 /// The orifice q = k·ssqrt(Δp), k = cd·A·sqrt(2/ρ), and dq/dΔp. With `p_lam` > 0 the flow is

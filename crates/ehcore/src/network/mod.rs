@@ -19,10 +19,9 @@ pub mod run;
 pub use plan::*;
 pub use rhs::Work;
 
-use crate::batch::LANES;
 use crate::common::table::off_grid;
 use crate::lanes::V;
-use components::{Branch, Inst, REGISTRY};
+use components::{AnyComp, Branch, Inst, REGISTRY};
 
 /// The far side of a flow that leaves the network (a leakage to nowhere, a volume change).
 pub const GROUND: usize = usize::MAX;
@@ -70,7 +69,7 @@ pub trait Component<const L: usize> {
     /// Values the flows need that do not depend on the algebraic pressures (a spool position).
     fn prepare(&self, _cx: &Cx<L>, _aux: &mut [V<L>]) {}
     /// Its flows (called also while the algebraic nodes are solved).
-    fn flows(&self, _cx: &Cx<L>, _e: &mut dyn Edges<L>) {}
+    fn flows<E: Edges<L>>(&self, _cx: &Cx<L>, _e: &mut E) {}
     /// A pressure it fixes once the algebraic nodes are known (an eliminated node).
     fn settle(&self, _cx: &Cx<L>) -> Option<(usize, V<L>)> {
         None
@@ -84,10 +83,6 @@ pub trait Component<const L: usize> {
     /// Its recorded signals ([`components::Info::signals`]).
     fn record(&self, _cx: &Cx<L>, _out: &mut [V<L>]) {}
 }
-
-/// A component at both widths the core runs: one run and a lane group.
-pub trait Comp: Component<1> + Component<LANES> + Send + Sync {}
-impl<T: Component<1> + Component<LANES> + Send + Sync> Comp for T {}
 
 /// What a node is once the network is compiled.
 #[derive(Clone, Debug)]
@@ -118,7 +113,7 @@ pub struct Network {
     pub roles: Vec<Role>,
     pub mech_names: Vec<String>,
     pub comp_names: Vec<String>,
-    pub(crate) comps: Vec<Box<dyn Comp>>,
+    pub(crate) comps: Vec<AnyComp>,
     /// each component's first recorded signal (after the nodes' and bodies')
     sig_off: Vec<usize>,
     pub states: Vec<String>,
@@ -141,6 +136,22 @@ pub struct Network {
     keep: Vec<(usize, Keep, String)>,
     /// nodes that must keep a compliance (index of their volume in the row; no component brings one)
     bare_volume: Vec<usize>,
+    /// the components' tables and sines with their row slots: evaluated once per evaluation
+    /// into the lanes' row, so a component reads every signal as a constant
+    shared: Vec<(usize, Signal)>,
+    /// the one algebraic node solved in closed form, when its flows allow it
+    closed: Option<Closed>,
+}
+
+/// One algebraic node whose flows are flow sources, laminar lines to known pressures and one
+/// orifice–line branch: Σ q_in = 0 is the branch's own quadratic (`model::valve::branch_flow`
+/// with the lines' resistance added), solved in closed form as the pump circuit does.
+#[derive(Clone, Debug)]
+struct Closed {
+    node: usize,
+    /// the flow sources and laminar lines (linear in the node's pressure)
+    linear: Vec<usize>,
+    branch: usize,
 }
 
 /// Row layout: node i's volume, p0, βe at 3i..3i+3, then the fluid's βe, ρ, p_ref.
@@ -201,6 +212,7 @@ impl Network {
         let mut base = Vec::new();
         let mut keys = Vec::new();
         let mut fixed_keys = Vec::new();
+        let mut shared = Vec::new();
         for (i, nd) in plan.nodes.iter().enumerate() {
             // a fixed node starts at its pressure (what a line's inner nodes start from)
             let p0 = match (&nd.kind, &nd.pressure) {
@@ -337,6 +349,7 @@ impl Network {
                         base.push(*x);
                     }
                     _ => {
+                        shared.push((base.len(), v.clone()));
                         fixed_keys.push((
                             key,
                             "a table or a sine here; only a constant can be varied by a batch"
@@ -399,7 +412,9 @@ impl Network {
         // build the components
         let mut states = Vec::new();
         let mut n_aux = 0;
-        let mut comps: Vec<Box<dyn Comp>> = Vec::new();
+        let mut comps: Vec<AnyComp> = Vec::new();
+        // each built component's type, and its first numeric parameter's base value
+        let mut kinds: Vec<(&str, f64)> = Vec::new();
         let mut comp_names = Vec::new();
         let mut infos = Vec::new();
         let mut keep = Vec::new();
@@ -431,7 +446,8 @@ impl Network {
                     s_orifice: if r.h[0] == u { 1.0 } else { -1.0 },
                     s_line: if lam.h[0] == mid { 1.0 } else { -1.0 },
                 };
-                comps.push(Box::new(b));
+                comps.push(b.into());
+                kinds.push(("branch", f64::NAN));
                 comp_names.push(format!("{}+{}", r.spec.name, lam.spec.name));
                 infos.push(components::Info {
                     flow_nodes: vec![u, d],
@@ -470,6 +486,7 @@ impl Network {
                 keep.push((r.k + j, k, format!("network.{}.{p}", r.spec.name)));
             }
             comps.push(c);
+            kinds.push((r.def.name, r.num.first().copied().unwrap_or(f64::NAN)));
             comp_names.push(r.spec.name.clone());
             infos.push(info);
         }
@@ -572,12 +589,13 @@ impl Network {
         for (j, &n) in alg.iter().enumerate() {
             alg_index[n] = j;
         }
-        let alg_comps = infos
+        let alg_comps: Vec<usize> = infos
             .iter()
             .enumerate()
             .filter(|(_, i)| i.flow_nodes.iter().any(|&n| alg_index[n] != NONE))
             .map(|(c, _)| c)
             .collect();
+        let closed = closed_form(&alg, &alg_comps, &kinds, &infos);
         let settle_comps = comp_names
             .iter()
             .enumerate()
@@ -628,7 +646,23 @@ impl Network {
             volume_nodes,
             keep,
             bare_volume,
+            shared,
+            closed,
         })
+    }
+
+    /// Solves every algebraic node by the general Newton iteration, none in closed form (the
+    /// tests hold the two equal).
+    pub fn solve_generally(&mut self) {
+        self.closed = None;
+    }
+
+    /// The algebraic nodes solved in closed form.
+    pub fn closed_form(&self) -> Vec<String> {
+        self.closed
+            .iter()
+            .map(|c| self.node_names[c.node].clone())
+            .collect()
     }
 
     pub fn comps_len(&self) -> usize {
@@ -739,4 +773,36 @@ impl Network {
             sqrt_two_rho: (2.0 / rho).sqrt(),
         }
     }
+}
+
+/// The closed form of [`Closed`] when the one algebraic node's flows allow it: flow sources and
+/// laminar lines (at least one with g > 0, which the runs keep) to other nodes, one branch.
+fn closed_form(
+    alg: &[usize],
+    alg_comps: &[usize],
+    kinds: &[(&str, f64)],
+    infos: &[components::Info],
+) -> Option<Closed> {
+    let [node] = *alg else { return None };
+    let (mut linear, mut branch, mut g_pos) = (Vec::new(), None, false);
+    for &ci in alg_comps {
+        let f = &infos[ci].flow_nodes;
+        if f.len() != 2 || f[0] == f[1] {
+            return None;
+        }
+        match kinds[ci] {
+            ("flow-source", _) => linear.push(ci),
+            ("laminar", g) => {
+                g_pos |= g > 0.0;
+                linear.push(ci);
+            }
+            ("branch", _) if branch.is_none() => branch = Some(ci),
+            _ => return None,
+        }
+    }
+    Some(Closed {
+        node,
+        linear,
+        branch: branch.filter(|_| g_pos)?,
+    })
 }

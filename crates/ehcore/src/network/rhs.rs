@@ -1,7 +1,8 @@
 //! The one right-hand side of a network, over lanes: node pressures (states, signals, the
 //! algebraic solve), the components' passes, the volume nodes' C·p' = Σ q_in.
 
-use super::{Comp, Component, Cx, Edges, Network, Role, GROUND, NODE_PRM, NONE};
+use super::components::AnyComp;
+use super::{Component, Cx, Edges, Network, Role, GROUND, NODE_PRM, NONE};
 use crate::lanes::V;
 use crate::model::node::Bracketed;
 
@@ -127,6 +128,7 @@ const MAX_NEWTON: u32 = 100;
 impl Network {
     /// dx = f(t, x) over the lanes; `w` then holds every pressure, body motion, flow input and
     /// the smallest chamber volume of this evaluation.
+    #[inline(always)]
     pub fn eval<const L: usize>(
         &self,
         t: f64,
@@ -134,9 +136,10 @@ impl Network {
         x: &[V<L>],
         dx: &mut [V<L>],
         w: &mut Work<L>,
-    ) where
-        dyn Comp: Component<L>,
-    {
+    ) {
+        for (slot, sig) in &self.shared {
+            w.prm[*slot] = V::splat(sig.at(t, left));
+        }
         let fluid = self.fluid(&w.prm);
         for (n, r) in self.roles.iter().enumerate() {
             match r {
@@ -173,7 +176,9 @@ impl Network {
                 c.prepare(&cx, aux);
             }
         }
-        if self.alg.len() == 1 {
+        if let Some(c) = &self.closed {
+            self.solve_closed(c, t, left, x, w, fluid);
+        } else if self.alg.len() == 1 {
             self.solve_one(t, left, x, w, fluid);
         } else if !self.alg.is_empty() {
             self.solve_coupled(t, left, x, w, fluid);
@@ -240,8 +245,63 @@ impl Network {
         }
     }
 
+    /// [`super::Closed`]: the linear flows' sum and conductance at p = 0, then the branch's
+    /// quadratic.
+    #[inline(always)]
+    fn solve_closed<const L: usize>(
+        &self,
+        c: &super::Closed,
+        t: f64,
+        left: bool,
+        x: &[V<L>],
+        w: &mut Work<L>,
+        fluid: super::FluidL<L>,
+    ) {
+        w.p[c.node] = V::splat(0.0);
+        w.g[0] = V::splat(0.0);
+        w.jac[0] = V::splat(0.0);
+        let Work {
+            prm,
+            p,
+            mx,
+            mv,
+            aux,
+            g,
+            jac,
+            alg_prev,
+            ..
+        } = &mut *w;
+        let cx = Cx {
+            t,
+            left,
+            x,
+            p,
+            mx,
+            mv,
+            aux,
+            prm,
+            fluid,
+        };
+        let mut r = Resid {
+            idx: &self.alg_index,
+            g,
+            jac,
+            n: 1,
+        };
+        for &ci in &c.linear {
+            self.comps[ci].flows(&cx, &mut r);
+        }
+        let AnyComp::Branch(b) = &self.comps[c.branch] else {
+            unreachable!("a closed form's branch is a branch")
+        };
+        let pn = b.closed(&cx, c.node, -g[0], jac[0]);
+        p[c.node] = pn;
+        alg_prev[0] = pn;
+    }
+
     /// One algebraic node: each lane's own safeguarded Newton ([`Bracketed`]) from the last
     /// root, stepped together until every lane has converged.
+    #[inline(always)]
     fn solve_one<const L: usize>(
         &self,
         t: f64,
@@ -249,9 +309,7 @@ impl Network {
         x: &[V<L>],
         w: &mut Work<L>,
         fluid: super::FluidL<L>,
-    ) where
-        dyn Comp: Component<L>,
-    {
+    ) {
         let node = self.alg[0];
         let start = w.alg_prev[0];
         let mut roots: [Bracketed; L] = core::array::from_fn(|l| {
@@ -319,9 +377,7 @@ impl Network {
         x: &[V<L>],
         w: &mut Work<L>,
         fluid: super::FluidL<L>,
-    ) where
-        dyn Comp: Component<L>,
-    {
+    ) {
         let n = self.alg.len();
         let mut done: [bool; L] = core::array::from_fn(|l| !w.live[l]);
         let mut first = [true; L];

@@ -2,7 +2,7 @@
 //! of a step takes the tables' left limits, so a step ending at a step of a table sees the
 //! value before it), the status checks at every grid point, the record every `save_every`.
 
-use super::{Comp, Component, Cx, Network, Work};
+use super::{Component, Cx, Network, Work};
 use crate::common::CANCEL_POLL_MASK;
 use crate::lanes::V;
 use crate::network::plan::NetMethod;
@@ -50,17 +50,63 @@ impl Network {
     }
 
     /// Runs L runs with parameter rows `rows`; lanes not `live` are skipped (their record stays
-    /// as given). `traj` holds per lane [signal][sample], NaN-filled by the caller.
+    /// as given). `traj` holds per lane [signal][sample], NaN-filled by the caller. Compiled
+    /// for the widest vector instructions the CPU has (the lanes' arithmetic is IEEE either
+    /// way, so the numbers do not depend on it).
     pub fn run_group<const L: usize>(
         &self,
         rows: [&[f64]; L],
         live: [bool; L],
         traj: &mut [f64],
         cancel: &AtomicBool,
-    ) -> [Ended; L]
-    where
-        dyn Comp: Component<L>,
-    {
+    ) -> [Ended; L] {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = std::is_x86_feature_detected!("fma");
+            if L >= 8 && fma && std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F and FMA, checked just above.
+                return unsafe { self.run_avx512(rows, live, traj, cancel) };
+            }
+            if fma && std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 and FMA, checked just above.
+                return unsafe { self.run_avx2(rows, live, traj, cancel) };
+            }
+        }
+        self.run_inner(rows, live, traj, cancel)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn run_avx512<const L: usize>(
+        &self,
+        rows: [&[f64]; L],
+        live: [bool; L],
+        traj: &mut [f64],
+        cancel: &AtomicBool,
+    ) -> [Ended; L] {
+        self.run_inner(rows, live, traj, cancel)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_avx2<const L: usize>(
+        &self,
+        rows: [&[f64]; L],
+        live: [bool; L],
+        traj: &mut [f64],
+        cancel: &AtomicBool,
+    ) -> [Ended; L] {
+        self.run_inner(rows, live, traj, cancel)
+    }
+
+    #[inline(always)]
+    fn run_inner<const L: usize>(
+        &self,
+        rows: [&[f64]; L],
+        live: [bool; L],
+        traj: &mut [f64],
+        cancel: &AtomicBool,
+    ) -> [Ended; L] {
         let sim = self.sim;
         let (dt, nsteps, se) = (sim.dt, sim.n_steps(), sim.save_every);
         let nsave = sim.n_saved();
@@ -194,10 +240,7 @@ impl Network {
     }
 
     /// Every signal at the last evaluation, in [`Network::signals`] order.
-    fn record<const L: usize>(&self, t: f64, x: &[V<L>], w: &Work<L>, out: &mut [V<L>])
-    where
-        dyn Comp: Component<L>,
-    {
+    fn record<const L: usize>(&self, t: f64, x: &[V<L>], w: &Work<L>, out: &mut [V<L>]) {
         let nn = self.n_nodes();
         out[..nn].copy_from_slice(&w.p);
         for m in 0..self.mech_names.len() {

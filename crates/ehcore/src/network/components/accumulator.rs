@@ -5,7 +5,7 @@
 //! so the node needs a volume of its own.
 use super::{Def, Info, Inst};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx};
+use crate::network::{Component, Cx};
 
 pub const DEF: Def = Def {
     name: "accumulator",
@@ -20,19 +20,19 @@ const V0: usize = 0;
 const P_PRE: usize = 1;
 const N: usize = 2;
 
-struct Accumulator {
+pub(crate) struct Accumulator {
     node: usize,
     k: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let node = i.h[0];
     let info = Info {
         vanishing: vec![node],
         signals: vec![i.signal_name("vf")],
         ..Info::default()
     };
-    Ok((Box::new(Accumulator { node, k: i.p(0) }), info))
+    Ok((Accumulator { node, k: i.p(0) }.into(), info))
 }
 
 impl Accumulator {

@@ -23,19 +23,40 @@ pub(crate) struct Branch {
 }
 
 impl Branch {
-    #[inline]
+    #[inline(always)]
     fn q<const L: usize>(&self, cx: &Cx<L>) -> (V<L>, V<L>) {
         let kq = cx.prm[self.k_orifice] * cx.fluid.sqrt_two_rho * self.area.at(cx);
         let r = 1.0 / cx.prm[self.k_line];
         valve::branch_flow_lanes(kq, r, cx.p[self.u] - cx.p[self.d])
     }
+
+    /// The pressure of its end `n` where its outflow q balances an inflow `qs` − G·p_n (flow
+    /// sources and lines to known pressures, `qs` = Σ q_source + Σ g·p, `cond` = G > 0):
+    /// p_n = (qs − q)/G, q the branch's flow with the resistance 1/G added (what the pump
+    /// circuit's closed form computes).
+    #[inline(always)]
+    pub(crate) fn closed<const L: usize>(
+        &self,
+        cx: &Cx<L>,
+        n: usize,
+        qs: V<L>,
+        cond: V<L>,
+    ) -> V<L> {
+        let far = if self.u == n { self.d } else { self.u };
+        let kq = cx.prm[self.k_orifice] * cx.fluid.sqrt_two_rho * self.area.at(cx);
+        let r = 1.0 / cx.prm[self.k_line] + 1.0 / cond;
+        let (q, _) = valve::branch_flow_lanes(kq, r, qs / cond - cx.p[far]);
+        (qs - q) / cond
+    }
 }
 
 impl<const L: usize> Component<L> for Branch {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    #[inline(always)]
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let (q, dq) = self.q(cx);
         e.edge(self.u, self.d, q, dq, -dq);
     }
+    #[inline(always)]
     fn settle(&self, cx: &Cx<L>) -> Option<(usize, V<L>)> {
         let q = self.q(cx).0;
         Some((self.m, cx.p[self.d] + q / cx.prm[self.k_line]))

@@ -4,7 +4,7 @@
 use super::{relief_valve::check_band, Def, Info, Inst};
 use crate::lanes::V;
 use crate::model::valve;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "check-valve",
@@ -21,13 +21,13 @@ const AREA_MAX: usize = 2;
 const CD: usize = 3;
 const G_LEAK: usize = 4;
 
-struct Check {
+pub(crate) struct Check {
     a: usize,
     b: usize,
     k: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     check_band(i)?;
     let (a, b) = (i.h[0], i.h[1]);
     let info = Info {
@@ -36,7 +36,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         signals: vec![i.signal_name("q")],
         ..Info::default()
     };
-    Ok((Box::new(Check { a, b, k: i.p(0) }), info))
+    Ok((Check { a, b, k: i.p(0) }.into(), info))
 }
 
 impl Check {
@@ -52,7 +52,7 @@ impl Check {
 }
 
 impl<const L: usize> Component<L> for Check {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let (q, dq) = self.q(cx);
         e.edge(self.a, self.b, q, dq, -dq);
     }

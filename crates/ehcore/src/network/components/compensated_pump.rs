@@ -4,7 +4,7 @@
 //! first order: the compensator's own dynamics), and q = d·speed(t) − c_leak·(p_out − p_in).
 use super::{link_if, Def, Info, Inst, Sig, G};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "compensated-pump",
@@ -21,7 +21,7 @@ const P_BAND: usize = 2;
 const C_LEAK: usize = 3;
 const TAU: usize = 4;
 
-struct CompensatedPump {
+pub(crate) struct CompensatedPump {
     a: usize,
     b: usize,
     k: usize,
@@ -30,7 +30,7 @@ struct CompensatedPump {
     lag: Option<usize>,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     if i.v(P_BAND).is_nan() || i.v(P_BAND) <= 0.0 {
         return Err(format!(
             "network.{}.p_band = {}: must be > 0",
@@ -56,7 +56,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         speed: i.sig(0),
         lag,
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl CompensatedPump {
@@ -92,7 +92,7 @@ impl<const L: usize> Component<L> for CompensatedPump {
             x[s] = prm[self.k + D_MAX];
         }
     }
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let (q, _, dqb) = self.q(cx);
         let c = cx.prm[self.k + C_LEAK];
         e.edge(self.a, self.b, q, c, dqb - c);

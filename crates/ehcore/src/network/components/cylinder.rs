@@ -5,7 +5,7 @@
 use super::{link_if, Def, Info, Inst, G};
 use crate::lanes::V;
 use crate::model::stops;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "cylinder",
@@ -40,7 +40,7 @@ const STOP_K: usize = 8;
 const STOP_B: usize = 9;
 const STOP_DELTA: usize = 10;
 
-struct Cylinder {
+pub(crate) struct Cylinder {
     a: usize,
     b: usize,
     rod: usize,
@@ -48,7 +48,7 @@ struct Cylinder {
     stops: bool,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (a, b, rod) = (i.h[0], i.h[1], i.m[0]);
     // the chambers must keep a volume over the stroke the stops allow
     let (lo, hi) = (i.v(X_MIN), i.v(X_MAX));
@@ -82,11 +82,11 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         k: i.p(0),
         stops: lo.is_finite() || hi.is_finite(),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl<const L: usize> Component<L> for Cylinder {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let prm = |j: usize| cx.prm[self.k + j];
         let (pa, pb) = (cx.p[self.a], cx.p[self.b]);
         let v = cx.mv[self.rod];

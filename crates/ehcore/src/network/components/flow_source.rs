@@ -2,7 +2,7 @@
 
 use super::{Def, Info, Inst, Sig};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "flow-source",
@@ -13,24 +13,25 @@ pub const DEF: Def = Def {
     make,
 };
 
-struct FlowSource {
+pub(crate) struct FlowSource {
     a: usize,
     b: usize,
     q: Sig,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (a, b) = (i.h[0], i.h[1]);
     let info = Info {
         flow_nodes: vec![a, b],
         signals: vec![i.signal_name("q")],
         ..Info::default()
     };
-    Ok((Box::new(FlowSource { a, b, q: i.sig(0) }), info))
+    Ok((FlowSource { a, b, q: i.sig(0) }.into(), info))
 }
 
 impl<const L: usize> Component<L> for FlowSource {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    #[inline(always)]
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let z = V::splat(0.0);
         e.edge(self.a, self.b, self.q.at(cx), z, z);
     }

@@ -4,7 +4,7 @@
 use super::{Def, Info, Inst, Sig};
 use crate::lanes::V;
 use crate::model::friction;
-use crate::network::{Comp, Component, Cx};
+use crate::network::{Component, Cx};
 
 pub const DEF: Def = Def {
     name: "inertia",
@@ -24,14 +24,14 @@ const V_EPS: usize = 5;
 const THETA0: usize = 6;
 const OMEGA0: usize = 7;
 
-struct Inertia {
+pub(crate) struct Inertia {
     shaft: usize,
     k: usize,
     s: usize,
     torque: Sig,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let shaft = i.m[0];
     let s = i.state(format!("theta@{}", i.name));
     i.state(format!("omega@{}", i.name));
@@ -45,7 +45,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         s,
         torque: i.sig(0),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl<const L: usize> Component<L> for Inertia {

@@ -2,7 +2,7 @@
 
 use super::{link_if, Def, Info, Inst};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "laminar",
@@ -13,13 +13,13 @@ pub const DEF: Def = Def {
     make,
 };
 
-struct Laminar {
+pub(crate) struct Laminar {
     a: usize,
     b: usize,
     k: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (a, b) = (i.h[0], i.h[1]);
     let info = Info {
         flow_nodes: vec![a, b],
@@ -27,11 +27,12 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         signals: vec![i.signal_name("q")],
         ..Info::default()
     };
-    Ok((Box::new(Laminar { a, b, k: i.p(0) }), info))
+    Ok((Laminar { a, b, k: i.p(0) }.into(), info))
 }
 
 impl<const L: usize> Component<L> for Laminar {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    #[inline(always)]
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let g = cx.prm[self.k];
         e.edge(self.a, self.b, g * (cx.p[self.a] - cx.p[self.b]), g, -g);
     }

@@ -6,7 +6,7 @@
 //! inner pressures between the end nodes' p0.
 use super::{Def, Info, Inst, G};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx, Edges, NODE_PRM};
+use crate::network::{Component, Cx, Edges, NODE_PRM};
 
 pub const DEF: Def = Def {
     name: "line",
@@ -25,7 +25,7 @@ const Q0: usize = 4;
 /// More sections than a line needs to resolve any resonance the steps can follow.
 pub const MAX_SEGMENTS: f64 = 1000.0;
 
-struct Line {
+pub(crate) struct Line {
     a: usize,
     b: usize,
     k: usize,
@@ -34,7 +34,7 @@ struct Line {
     s: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let seg = i.v(3);
     if !((1.0..=MAX_SEGMENTS).contains(&seg) && seg.fract() == 0.0) {
         return Err(format!(
@@ -67,13 +67,14 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         ..Info::default()
     };
     Ok((
-        Box::new(Line {
+        Line {
             a,
             b,
             k: i.p(0),
             n,
             s,
-        }),
+        }
+        .into(),
         info,
     ))
 }
@@ -90,7 +91,7 @@ impl<const L: usize> Component<L> for Line {
             x[self.s + n + k - 1] = pa + (pb - pa) * f;
         }
     }
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let z = V::splat(0.0);
         e.edge(self.a, G, cx.x[self.s], z, z);
         e.edge(G, self.b, cx.x[self.s + self.n - 1], z, z);

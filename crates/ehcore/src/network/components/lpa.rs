@@ -12,7 +12,7 @@
 use super::{Def, Info, Inst, Sig};
 use crate::lanes::V;
 use crate::model::{cylinder, valve};
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "load-pressure-actuator",
@@ -32,7 +32,7 @@ const W: usize = 5;
 const U_MAX: usize = 6;
 const TAU: usize = 7;
 
-struct Lpa {
+pub(crate) struct Lpa {
     p: usize,
     t: usize,
     rod: usize,
@@ -45,7 +45,7 @@ struct Lpa {
     aux: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (p, t, rod) = (i.h[0], i.h[1], i.m[0]);
     let s = i.state(i.signal_name("x3"));
     let lag = i.v(TAU) > 0.0;
@@ -71,7 +71,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         lag,
         aux: i.aux(2),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl Lpa {
@@ -98,7 +98,7 @@ impl<const L: usize> Component<L> for Lpa {
         };
         aux[self.aux + 1] = u;
     }
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let (qs, dq) = self.supply(cx);
         e.edge(self.p, self.t, qs, dq, V::splat(0.0));
     }

@@ -4,7 +4,7 @@
 use super::{Def, Info, Inst, Sig};
 use crate::lanes::V;
 use crate::model::friction;
-use crate::network::{Comp, Component, Cx};
+use crate::network::{Component, Cx};
 
 pub const DEF: Def = Def {
     name: "mass",
@@ -25,14 +25,14 @@ const V_EPS: usize = 6;
 const X0: usize = 7;
 const V0: usize = 8;
 
-struct Mass {
+pub(crate) struct Mass {
     body: usize,
     k: usize,
     s: usize,
     force: Sig,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let body = i.m[0];
     let s = i.state(format!("{}.x", i.name));
     i.state(format!("{}.v", i.name));
@@ -46,7 +46,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         s,
         force: i.sig(0),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl<const L: usize> Component<L> for Mass {

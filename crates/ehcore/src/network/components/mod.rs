@@ -5,7 +5,8 @@
 //! through [`Component`]; its laws are the ones in `model/`.
 
 use super::plan::Signal;
-use super::{Comp, GROUND};
+use super::{Component, Cx, Edges, GROUND};
+use crate::lanes::V;
 
 mod accumulator;
 mod branch;
@@ -28,26 +29,99 @@ mod spring_piston;
 
 pub(crate) use branch::Branch;
 
-/// Every component type: the front's `type` names, their ports and parameters.
-pub const REGISTRY: &[Def] = &[
-    flow_source::DEF,
-    pump::DEF,
-    orifice::DEF,
-    laminar::DEF,
-    servo_valve::DEF,
-    cylinder::DEF,
-    lpa::DEF,
-    spring_piston::DEF,
-    mass::DEF,
-    rod::DEF,
-    relief_valve::DEF,
-    check_valve::DEF,
-    accumulator::DEF,
-    motor::DEF,
-    inertia::DEF,
-    compensated_pump::DEF,
-    line::DEF,
-];
+macro_rules! registry {
+    ($($m:ident :: $t:ident),* $(,)?) => {
+        /// Every component type: the front's `type` names, their ports and parameters.
+        pub const REGISTRY: &[Def] = &[$($m::DEF),*];
+
+        /// A built component, one variant per type: a step dispatches by a match the compiler
+        /// sees through, so every law inlines into the lane loop.
+        pub(crate) enum AnyComp {
+            Branch(Branch),
+            $($t($m::$t)),*
+        }
+
+        impl From<Branch> for AnyComp {
+            fn from(c: Branch) -> Self {
+                AnyComp::Branch(c)
+            }
+        }
+        $(impl From<$m::$t> for AnyComp {
+            fn from(c: $m::$t) -> Self {
+                AnyComp::$t(c)
+            }
+        })*
+
+        macro_rules! each {
+            ($s:expr, $c:ident => $e:expr) => {
+                match $s {
+                    AnyComp::Branch($c) => $e,
+                    $(AnyComp::$t($c) => $e),*
+                }
+            };
+        }
+
+        impl<const L: usize> Component<L> for AnyComp {
+            #[inline(always)]
+            fn init(&self, prm: &[V<L>], x: &mut [V<L>]) {
+                each!(self, c => Component::<L>::init(c, prm, x))
+            }
+            #[inline(always)]
+            fn kinematics(&self, prm: &[V<L>], x: &[V<L>], mx: &mut [V<L>], mv: &mut [V<L>]) {
+                each!(self, c => Component::<L>::kinematics(c, prm, x, mx, mv))
+            }
+            #[inline(always)]
+            fn prepare(&self, cx: &Cx<L>, aux: &mut [V<L>]) {
+                each!(self, c => c.prepare(cx, aux))
+            }
+            #[inline(always)]
+            fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
+                each!(self, c => c.flows(cx, e))
+            }
+            #[inline(always)]
+            fn settle(&self, cx: &Cx<L>) -> Option<(usize, V<L>)> {
+                each!(self, c => c.settle(cx))
+            }
+            #[inline(always)]
+            fn capacity(&self, cx: &Cx<L>, vol: &mut [V<L>], compl: &mut [V<L>], vmin: &mut V<L>) {
+                each!(self, c => c.capacity(cx, vol, compl, vmin))
+            }
+            #[inline(always)]
+            fn forces(&self, cx: &Cx<L>, force: &mut [V<L>], dx: &mut [V<L>]) {
+                each!(self, c => c.forces(cx, force, dx))
+            }
+            #[inline(always)]
+            fn mech(&self, cx: &Cx<L>, force: &[V<L>], dx: &mut [V<L>]) {
+                each!(self, c => c.mech(cx, force, dx))
+            }
+            #[inline(always)]
+            fn record(&self, cx: &Cx<L>, out: &mut [V<L>]) {
+                each!(self, c => c.record(cx, out))
+            }
+        }
+    };
+}
+
+// one line per component type
+registry! {
+    flow_source::FlowSource,
+    pump::Pump,
+    orifice::Orifice,
+    laminar::Laminar,
+    servo_valve::ServoValve,
+    cylinder::Cylinder,
+    lpa::Lpa,
+    spring_piston::SpringPiston,
+    mass::Mass,
+    rod::Rod,
+    relief_valve::Relief,
+    check_valve::Check,
+    accumulator::Accumulator,
+    motor::Motor,
+    inertia::Inertia,
+    compensated_pump::CompensatedPump,
+    line::Line,
+}
 
 /// A component type.
 pub struct Def {
@@ -60,7 +134,7 @@ pub struct Def {
     pub num: &'static [&'static str],
     /// "number or table" parameters (signals), after the numeric ones in the row
     pub sig: &'static [&'static str],
-    pub make: fn(&mut Inst) -> Result<(Box<dyn Comp>, Info), String>,
+    pub(crate) make: fn(&mut Inst) -> Result<(AnyComp, Info), String>,
 }
 
 /// What the network needs to know of a component's structure.
@@ -117,13 +191,8 @@ impl Inst<'_> {
     }
     /// Signal `i`: its constant sits in the row after the numeric parameters.
     pub fn sig(&self, i: usize) -> Sig {
-        let slot = self.k + self.num.len() + i;
-        match &self.sig[i] {
-            Signal::Const(_) => Sig { slot, shared: None },
-            s => Sig {
-                slot,
-                shared: Some(s.clone()),
-            },
+        Sig {
+            slot: self.k + self.num.len() + i,
         }
     }
     /// The base value of numeric parameter `i`.
@@ -135,21 +204,17 @@ impl Inst<'_> {
     }
 }
 
-/// A signal parameter: a constant from the row (so a batch can vary it per run) or a shared
-/// table or sine.
+/// A signal parameter: its slot in the row, which holds the constant (so a batch can vary it
+/// per run) or, for a table or a sine, the value the evaluation wrote there.
 #[derive(Clone, Debug)]
 pub struct Sig {
     pub slot: usize,
-    pub shared: Option<Signal>,
 }
 
 impl Sig {
-    #[inline]
+    #[inline(always)]
     pub fn at<const L: usize>(&self, cx: &super::Cx<'_, L>) -> crate::lanes::V<L> {
-        match &self.shared {
-            None => cx.prm[self.slot],
-            Some(s) => crate::lanes::V::splat(s.at(cx.t, cx.left)),
-        }
+        cx.prm[self.slot]
     }
 }
 

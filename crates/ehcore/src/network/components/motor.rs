@@ -2,7 +2,7 @@
 //! it passes q = d·ω + c_leak·(pA − pB) from A to B and puts the torque d·(pA − pB) on the shaft.
 use super::{link_if, Def, Info, Inst};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "motor",
@@ -13,14 +13,14 @@ pub const DEF: Def = Def {
     make,
 };
 
-struct Motor {
+pub(crate) struct Motor {
     a: usize,
     b: usize,
     shaft: usize,
     k: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (a, b, shaft) = (i.h[0], i.h[1], i.m[0]);
     let info = Info {
         flow_nodes: vec![a, b],
@@ -34,7 +34,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         shaft,
         k: i.p(0),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl Motor {
@@ -46,7 +46,7 @@ impl Motor {
 }
 
 impl<const L: usize> Component<L> for Motor {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let c = cx.prm[self.k + 1];
         e.edge(self.a, self.b, self.q(cx), c, -c);
     }

@@ -4,7 +4,7 @@
 use super::{Def, Info, Inst, Sig};
 use crate::lanes::V;
 use crate::model::valve;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "orifice",
@@ -15,14 +15,14 @@ pub const DEF: Def = Def {
     make,
 };
 
-struct Orifice {
+pub(crate) struct Orifice {
     a: usize,
     b: usize,
     k: usize,
     area: Sig,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (a, b) = (i.h[0], i.h[1]);
     let info = Info {
         flow_nodes: vec![a, b],
@@ -36,7 +36,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         k: i.p(0),
         area: i.sig(0),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl Orifice {
@@ -48,7 +48,7 @@ impl Orifice {
 }
 
 impl<const L: usize> Component<L> for Orifice {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let (q, dq) = self.q(cx);
         e.edge(self.a, self.b, q, dq, -dq);
     }

@@ -2,7 +2,7 @@
 
 use super::{link_if, Def, Info, Inst, Sig};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "pump",
@@ -13,14 +13,14 @@ pub const DEF: Def = Def {
     make,
 };
 
-struct Pump {
+pub(crate) struct Pump {
     a: usize,
     b: usize,
     k: usize,
     speed: Sig,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (a, b) = (i.h[0], i.h[1]);
     let info = Info {
         flow_nodes: vec![a, b],
@@ -34,7 +34,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         k: i.p(0),
         speed: i.sig(0),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl Pump {
@@ -46,7 +46,7 @@ impl Pump {
 }
 
 impl<const L: usize> Component<L> for Pump {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let (q, c) = self.q(cx);
         e.edge(self.a, self.b, q, c, -c);
     }

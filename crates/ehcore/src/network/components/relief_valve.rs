@@ -4,7 +4,7 @@
 use super::{Def, Info, Inst};
 use crate::lanes::V;
 use crate::model::valve;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "relief-valve",
@@ -21,7 +21,7 @@ const AREA_MAX: usize = 2;
 const CD: usize = 3;
 const TAU: usize = 4;
 
-struct Relief {
+pub(crate) struct Relief {
     a: usize,
     b: usize,
     k: usize,
@@ -41,7 +41,7 @@ pub(super) fn check_band(i: &Inst) -> Result<(), String> {
     Ok(())
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     check_band(i)?;
     let (a, b) = (i.h[0], i.h[1]);
     let lag = (i.v(TAU) > 0.0).then(|| i.state(i.signal_name("area")));
@@ -57,7 +57,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         k: i.p(0),
         lag,
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl Relief {
@@ -81,7 +81,7 @@ impl Relief {
 }
 
 impl<const L: usize> Component<L> for Relief {
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let (q, dq) = self.q(cx);
         e.edge(self.a, self.b, q, dq, -dq);
     }

@@ -4,7 +4,7 @@
 
 use super::{Def, Info, Inst};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx};
+use crate::network::{Component, Cx};
 
 pub const DEF: Def = Def {
     name: "rod",
@@ -15,14 +15,14 @@ pub const DEF: Def = Def {
     make,
 };
 
-struct Rod {
+pub(crate) struct Rod {
     a: usize,
     b: usize,
     k: usize,
     s: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let (a, b) = (i.m[0], i.m[1]);
     if a == b {
         return Err(format!(
@@ -42,7 +42,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
             .collect(),
         ..Info::default()
     };
-    Ok((Box::new(Rod { a, b, k: i.p(0), s }), info))
+    Ok((Rod { a, b, k: i.p(0), s }.into(), info))
 }
 
 impl<const L: usize> Component<L> for Rod {

@@ -6,7 +6,7 @@
 use super::{Def, Info, Inst, Sig};
 use crate::lanes::V;
 use crate::model::valve;
-use crate::network::{Comp, Component, Cx, Edges};
+use crate::network::{Component, Cx, Edges};
 
 pub const DEF: Def = Def {
     name: "servo-valve",
@@ -37,7 +37,7 @@ enum Spool {
     Second,
 }
 
-struct ServoValve {
+pub(crate) struct ServoValve {
     ports: [usize; 4],
     k: usize,
     cmd: Sig,
@@ -48,7 +48,7 @@ struct ServoValve {
     aux: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let spool = if i.v(WN) > 0.0 {
         Spool::Second
     } else if i.v(TAU) > 0.0 {
@@ -91,7 +91,7 @@ fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
         s,
         aux: i.aux(2),
     };
-    Ok((Box::new(c), info))
+    Ok((c.into(), info))
 }
 
 impl ServoValve {
@@ -126,7 +126,7 @@ impl<const L: usize> Component<L> for ServoValve {
         aux[self.aux] = xv.sat(prm(XV_MAX));
         aux[self.aux + 1] = u;
     }
-    fn flows(&self, cx: &Cx<L>, e: &mut dyn Edges<L>) {
+    fn flows<E: Edges<L>>(&self, cx: &Cx<L>, e: &mut E) {
         let [p, t, a, b] = self.ports;
         let [pa, at, bt, pb] = self.edges(cx);
         e.edge(p, a, pa.0, pa.1, -pa.1);

@@ -3,7 +3,7 @@
 
 use super::{Def, Info, Inst};
 use crate::lanes::V;
-use crate::network::{Comp, Component, Cx};
+use crate::network::{Component, Cx};
 
 pub const DEF: Def = Def {
     name: "spring-piston",
@@ -14,19 +14,19 @@ pub const DEF: Def = Def {
     make,
 };
 
-struct SpringPiston {
+pub(crate) struct SpringPiston {
     n: usize,
     k: usize,
 }
 
-fn make(i: &mut Inst) -> Result<(Box<dyn Comp>, Info), String> {
+fn make(i: &mut Inst) -> Result<(super::AnyComp, Info), String> {
     let n = i.h[0];
     let info = Info {
         cap_nodes: vec![n],
         signals: vec![i.signal_name("x")],
         ..Info::default()
     };
-    Ok((Box::new(SpringPiston { n, k: i.p(0) }), info))
+    Ok((SpringPiston { n, k: i.p(0) }.into(), info))
 }
 
 impl SpringPiston {
@@ -37,6 +37,7 @@ impl SpringPiston {
 }
 
 impl<const L: usize> Component<L> for SpringPiston {
+    #[inline(always)]
     fn capacity(&self, cx: &Cx<L>, vol: &mut [V<L>], compl: &mut [V<L>], _vmin: &mut V<L>) {
         let (ac, k) = (cx.prm[self.k], cx.prm[self.k + 1]);
         vol[self.n] += cx.prm[self.k + 2] + ac * self.x(cx);
