@@ -556,7 +556,10 @@ fn the_closed_form_node_equals_the_newton_solve() {
     for (s, name) in net.signals.iter().enumerate() {
         let (x, y) = (&a[s * nt..(s + 1) * nt], &b[s * nt..(s + 1) * nt]);
         let scale = y.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
-        let err = x.iter().zip(y).fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
+        let err = x
+            .iter()
+            .zip(y)
+            .fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
         assert!(err <= 1e-12 * scale, "{name}: {:.2e} of scale", err / scale);
     }
     // four branches at the pump node: Newton

@@ -445,6 +445,8 @@ impl Network {
                     area: inst.sig(0),
                     s_orifice: if r.h[0] == u { 1.0 } else { -1.0 },
                     s_line: if lam.h[0] == mid { 1.0 } else { -1.0 },
+                    aux: inst.aux(2),
+                    cached: false,
                 };
                 comps.push(b.into());
                 kinds.push(("branch", f64::NAN));
@@ -596,6 +598,11 @@ impl Network {
             .map(|(c, _)| c)
             .collect();
         let closed = closed_form(&alg, &alg_comps, &kinds, &infos);
+        if let Some(c) = &closed {
+            if let AnyComp::Branch(b) = &mut comps[c.branch] {
+                b.cached = true;
+            }
+        }
         let settle_comps = comp_names
             .iter()
             .enumerate()
@@ -654,7 +661,11 @@ impl Network {
     /// Solves every algebraic node by the general Newton iteration, none in closed form (the
     /// tests hold the two equal).
     pub fn solve_generally(&mut self) {
-        self.closed = None;
+        if let Some(c) = self.closed.take() {
+            if let AnyComp::Branch(b) = &mut self.comps[c.branch] {
+                b.cached = false;
+            }
+        }
     }
 
     /// The algebraic nodes solved in closed form.

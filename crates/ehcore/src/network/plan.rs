@@ -21,14 +21,20 @@ impl Signal {
     /// The value at t; a table's left limit when `left`.
     #[inline]
     pub fn at(&self, t: f64, left: bool) -> f64 {
+        self.at_hint(t, left, &mut 0)
+    }
+
+    /// [`Signal::at`] with a table's search starting from the row `hint` (the value does not
+    /// depend on it; the last row found is written back).
+    #[inline]
+    pub fn at_hint(&self, t: f64, left: bool, hint: &mut usize) -> f64 {
         match self {
             Signal::Const(v) => *v,
             Signal::Table(tb) => {
-                let mut h = 0;
                 if left {
-                    tb.eval_left(t, &mut h)
+                    tb.eval_left(t, hint)
                 } else {
-                    tb.eval_hint(t, &mut h)
+                    tb.eval_hint(t, hint)
                 }
             }
             Signal::Sine {

@@ -23,6 +23,8 @@ pub struct Work<const L: usize> {
     pub live: [bool; L],
     /// the algebraic pressures of the last evaluation (the next solve's start)
     alg_prev: Vec<V<L>>,
+    /// the shared signals' last table rows
+    hints: Vec<usize>,
     g: Vec<V<L>>,
     jac: Vec<V<L>>,
     /// coupled Newton, per lane: accepted p, trial p, step, matrix scratch
@@ -55,6 +57,7 @@ impl<const L: usize> Work<L> {
             vmin: V::splat(f64::INFINITY),
             live: [true; L],
             alg_prev,
+            hints: vec![0; net.shared.len()],
             g: z(na),
             jac: z(na * na),
             acc: vec![0.0; na * L],
@@ -85,7 +88,7 @@ impl<const L: usize> Resid<'_, L> {
 }
 
 impl<const L: usize> Edges<L> for Resid<'_, L> {
-    #[inline]
+    #[inline(always)]
     fn edge(&mut self, from: usize, to: usize, q: V<L>, df: V<L>, dt: V<L>) {
         let (i, j) = (self.alg(from), self.alg(to));
         let n = self.n;
@@ -110,7 +113,7 @@ impl<const L: usize> Edges<L> for Resid<'_, L> {
 struct Inflow<'a, const L: usize>(&'a mut [V<L>]);
 
 impl<const L: usize> Edges<L> for Inflow<'_, L> {
-    #[inline]
+    #[inline(always)]
     fn edge(&mut self, from: usize, to: usize, q: V<L>, _df: V<L>, _dt: V<L>) {
         if from != GROUND {
             self.0[from] = self.0[from] - q;
@@ -137,8 +140,8 @@ impl Network {
         dx: &mut [V<L>],
         w: &mut Work<L>,
     ) {
-        for (slot, sig) in &self.shared {
-            w.prm[*slot] = V::splat(sig.at(t, left));
+        for ((slot, sig), h) in self.shared.iter().zip(&mut w.hints) {
+            w.prm[*slot] = V::splat(sig.at_hint(t, left, h));
         }
         let fluid = self.fluid(&w.prm);
         for (n, r) in self.roles.iter().enumerate() {
@@ -294,9 +297,11 @@ impl Network {
         let AnyComp::Branch(b) = &self.comps[c.branch] else {
             unreachable!("a closed form's branch is a branch")
         };
-        let pn = b.closed(&cx, c.node, -g[0], jac[0]);
+        let (pn, q, dq) = b.closed(&cx, c.node, -g[0], jac[0]);
         p[c.node] = pn;
         alg_prev[0] = pn;
+        aux[b.aux] = q;
+        aux[b.aux + 1] = dq;
     }
 
     /// One algebraic node: each lane's own safeguarded Newton ([`Bracketed`]) from the last

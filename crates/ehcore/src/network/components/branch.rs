@@ -20,20 +20,33 @@ pub(crate) struct Branch {
     pub s_orifice: f64,
     /// +1 when the line's ports run m → d
     pub s_line: f64,
+    /// two auxiliary slots: q and dq/d(p_u − p_d) of the closed form that solved its end node
+    pub aux: usize,
+    /// its end node is solved in closed form ([`Branch::closed`]): the flow that balanced the
+    /// node is the flow (not one recomputed from the node's pressure, which rounds apart)
+    pub cached: bool,
 }
 
 impl Branch {
     #[inline(always)]
     fn q<const L: usize>(&self, cx: &Cx<L>) -> (V<L>, V<L>) {
+        if self.cached {
+            return (cx.aux[self.aux], cx.aux[self.aux + 1]);
+        }
+        self.q_fresh(cx)
+    }
+
+    #[inline(always)]
+    fn q_fresh<const L: usize>(&self, cx: &Cx<L>) -> (V<L>, V<L>) {
         let kq = cx.prm[self.k_orifice] * cx.fluid.sqrt_two_rho * self.area.at(cx);
         let r = 1.0 / cx.prm[self.k_line];
         valve::branch_flow_lanes(kq, r, cx.p[self.u] - cx.p[self.d])
     }
 
-    /// The pressure of its end `n` where its outflow q balances an inflow `qs` − G·p_n (flow
+    /// The pressure of its end `n` where its outflow balances an inflow `qs` − G·p_n (flow
     /// sources and lines to known pressures, `qs` = Σ q_source + Σ g·p, `cond` = G > 0):
-    /// p_n = (qs − q)/G, q the branch's flow with the resistance 1/G added (what the pump
-    /// circuit's closed form computes).
+    /// p_n = (qs − q_out)/G, q_out the branch's flow with the resistance 1/G added (what the
+    /// pump circuit's closed form computes). Returns p_n and the branch's (q, dq) from u to d.
     #[inline(always)]
     pub(crate) fn closed<const L: usize>(
         &self,
@@ -41,12 +54,17 @@ impl Branch {
         n: usize,
         qs: V<L>,
         cond: V<L>,
-    ) -> V<L> {
+    ) -> (V<L>, V<L>, V<L>) {
         let far = if self.u == n { self.d } else { self.u };
         let kq = cx.prm[self.k_orifice] * cx.fluid.sqrt_two_rho * self.area.at(cx);
-        let r = 1.0 / cx.prm[self.k_line] + 1.0 / cond;
-        let (q, _) = valve::branch_flow_lanes(kq, r, qs / cond - cx.p[far]);
-        (qs - q) / cond
+        let r = 1.0 / cx.prm[self.k_line];
+        let (q, _) = valve::branch_flow_lanes(kq, r + 1.0 / cond, qs / cond - cx.p[far]);
+        let pn = (qs - q) / cond;
+        // its flow u → d and the derivative by p_u − p_d at the solved pressures
+        let k2 = kq * kq;
+        let dq = V::select_pos(kq, k2 / (r * k2 + 2.0 * q.abs()), V::splat(0.0));
+        let q_ud = if self.u == n { q } else { -q };
+        (pn, q_ud, dq)
     }
 }
 
