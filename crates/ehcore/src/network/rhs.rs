@@ -8,7 +8,10 @@ use crate::model::node::Bracketed;
 
 /// Everything one evaluation writes, sized once per lane group (the step loop allocates nothing).
 pub struct Work<const L: usize> {
+    /// the lanes' rows (the fluid's values are read once, by [`Work::new`])
     pub prm: Vec<V<L>>,
+    /// the fluid's values and products, fixed for a run
+    pub(crate) fluid: super::FluidL<L>,
     pub p: Vec<V<L>>,
     pub mx: Vec<V<L>>,
     pub mv: Vec<V<L>>,
@@ -45,6 +48,7 @@ impl<const L: usize> Work<L> {
         let z = |n: usize| vec![V::splat(0.0); n];
         let alg_prev = net.alg.iter().map(|&n| prm[NODE_PRM * n + 1]).collect();
         Self {
+            fluid: net.fluid(&prm),
             prm,
             p: z(nn),
             mx: z(net.mech_names.len()),
@@ -143,7 +147,7 @@ impl Network {
         for ((slot, sig), h) in self.shared.iter().zip(&mut w.hints) {
             w.prm[*slot] = V::splat(sig.at_hint(t, left, h));
         }
-        let fluid = self.fluid(&w.prm);
+        let fluid = w.fluid;
         for (n, r) in self.roles.iter().enumerate() {
             match r {
                 Role::State(s) => w.p[n] = x[*s],

@@ -132,6 +132,7 @@ impl Network {
         );
         let mut rec = vec![z; ns];
         let h = dt;
+        let mut save_in = 0;
         for i in 0..=nsteps {
             let ti = i as f64 * dt;
             if i & CANCEL_POLL_MASK == 0 && cancel.load(Ordering::Relaxed) {
@@ -148,7 +149,9 @@ impl Network {
             }
             self.eval(ti, false, &x, &mut k1, &mut w);
             self.check(ti, &x, &k1, &mut w, &mut ended);
-            if i % se == 0 {
+            // the record every `se` steps, counted without a division per step
+            if save_in == 0 {
+                save_in = se;
                 let k = i / se;
                 self.record(ti, &x, &w, &mut rec);
                 for l in 0..L {
@@ -160,6 +163,7 @@ impl Network {
                     }
                 }
             }
+            save_in -= 1;
             if i == nsteps || !w.live.iter().any(|&b| b) {
                 break;
             }
@@ -256,7 +260,7 @@ impl Network {
             mv: &w.mv,
             aux: &w.aux,
             prm: &w.prm,
-            fluid: self.fluid(&w.prm),
+            fluid: w.fluid,
         };
         for (c, &o) in self.comps.iter().zip(&self.sig_off) {
             c.record(&cx, &mut out[o..]);
