@@ -155,6 +155,12 @@ impl Bracketed {
     #[inline]
     fn step(&mut self, g: f64, dg: f64, known: f64, n: u32) {
         let p = self.p;
+        // the search ran off to infinity: no pressure balances the flows
+        if !p.is_finite() {
+            self.p = f64::NAN;
+            self.done = true;
+            return;
+        }
         let newton = if dg > 0.0 {
             g.abs() / dg
         } else {
