@@ -1,13 +1,17 @@
 //! The one right-hand side of a network, over lanes: node pressures (states, signals, the
 //! algebraic solve), the components' passes, the volume nodes' C·p' = Σ q_in.
 
-use super::{Comp, Component, Cx, Edges, Network, Role, GROUND, NODE_PRM, NONE};
+use super::components::AnyComp;
+use super::{Component, Cx, Edges, Network, Role, GROUND, NODE_PRM, NONE};
 use crate::lanes::V;
 use crate::model::node::Bracketed;
 
 /// Everything one evaluation writes, sized once per lane group (the step loop allocates nothing).
 pub struct Work<const L: usize> {
+    /// the lanes' rows (the fluid's values are read once, by [`Work::new`])
     pub prm: Vec<V<L>>,
+    /// the fluid's values and products, fixed for a run
+    pub(crate) fluid: super::FluidL<L>,
     pub p: Vec<V<L>>,
     pub mx: Vec<V<L>>,
     pub mv: Vec<V<L>>,
@@ -22,6 +26,8 @@ pub struct Work<const L: usize> {
     pub live: [bool; L],
     /// the algebraic pressures of the last evaluation (the next solve's start)
     alg_prev: Vec<V<L>>,
+    /// the shared signals' last table rows
+    hints: Vec<usize>,
     g: Vec<V<L>>,
     jac: Vec<V<L>>,
     /// coupled Newton, per lane: accepted p, trial p, step, matrix scratch
@@ -42,6 +48,7 @@ impl<const L: usize> Work<L> {
         let z = |n: usize| vec![V::splat(0.0); n];
         let alg_prev = net.alg.iter().map(|&n| prm[NODE_PRM * n + 1]).collect();
         Self {
+            fluid: net.fluid(&prm),
             prm,
             p: z(nn),
             mx: z(net.mech_names.len()),
@@ -54,6 +61,7 @@ impl<const L: usize> Work<L> {
             vmin: V::splat(f64::INFINITY),
             live: [true; L],
             alg_prev,
+            hints: vec![0; net.shared.len()],
             g: z(na),
             jac: z(na * na),
             acc: vec![0.0; na * L],
@@ -84,7 +92,7 @@ impl<const L: usize> Resid<'_, L> {
 }
 
 impl<const L: usize> Edges<L> for Resid<'_, L> {
-    #[inline]
+    #[inline(always)]
     fn edge(&mut self, from: usize, to: usize, q: V<L>, df: V<L>, dt: V<L>) {
         let (i, j) = (self.alg(from), self.alg(to));
         let n = self.n;
@@ -109,7 +117,7 @@ impl<const L: usize> Edges<L> for Resid<'_, L> {
 struct Inflow<'a, const L: usize>(&'a mut [V<L>]);
 
 impl<const L: usize> Edges<L> for Inflow<'_, L> {
-    #[inline]
+    #[inline(always)]
     fn edge(&mut self, from: usize, to: usize, q: V<L>, _df: V<L>, _dt: V<L>) {
         if from != GROUND {
             self.0[from] = self.0[from] - q;
@@ -127,6 +135,7 @@ const MAX_NEWTON: u32 = 100;
 impl Network {
     /// dx = f(t, x) over the lanes; `w` then holds every pressure, body motion, flow input and
     /// the smallest chamber volume of this evaluation.
+    #[inline(always)]
     pub fn eval<const L: usize>(
         &self,
         t: f64,
@@ -134,10 +143,11 @@ impl Network {
         x: &[V<L>],
         dx: &mut [V<L>],
         w: &mut Work<L>,
-    ) where
-        dyn Comp: Component<L>,
-    {
-        let fluid = self.fluid(&w.prm);
+    ) {
+        for ((slot, sig), h) in self.shared.iter().zip(&mut w.hints) {
+            w.prm[*slot] = V::splat(sig.at_hint(t, left, h));
+        }
+        let fluid = w.fluid;
         for (n, r) in self.roles.iter().enumerate() {
             match r {
                 Role::State(s) => w.p[n] = x[*s],
@@ -173,7 +183,9 @@ impl Network {
                 c.prepare(&cx, aux);
             }
         }
-        if self.alg.len() == 1 {
+        if let Some(c) = &self.closed {
+            self.solve_closed(c, t, left, x, w, fluid);
+        } else if self.alg.len() == 1 {
             self.solve_one(t, left, x, w, fluid);
         } else if !self.alg.is_empty() {
             self.solve_coupled(t, left, x, w, fluid);
@@ -240,8 +252,65 @@ impl Network {
         }
     }
 
+    /// [`super::Closed`]: the linear flows' sum and conductance at p = 0, then the branch's
+    /// quadratic.
+    #[inline(always)]
+    fn solve_closed<const L: usize>(
+        &self,
+        c: &super::Closed,
+        t: f64,
+        left: bool,
+        x: &[V<L>],
+        w: &mut Work<L>,
+        fluid: super::FluidL<L>,
+    ) {
+        w.p[c.node] = V::splat(0.0);
+        w.g[0] = V::splat(0.0);
+        w.jac[0] = V::splat(0.0);
+        let Work {
+            prm,
+            p,
+            mx,
+            mv,
+            aux,
+            g,
+            jac,
+            alg_prev,
+            ..
+        } = &mut *w;
+        let cx = Cx {
+            t,
+            left,
+            x,
+            p,
+            mx,
+            mv,
+            aux,
+            prm,
+            fluid,
+        };
+        let mut r = Resid {
+            idx: &self.alg_index,
+            g,
+            jac,
+            n: 1,
+        };
+        for &ci in &c.linear {
+            self.comps[ci].flows(&cx, &mut r);
+        }
+        let AnyComp::Branch(b) = &self.comps[c.branch] else {
+            unreachable!("a closed form's branch is a branch")
+        };
+        let (pn, q, dq) = b.closed(&cx, c.node, -g[0], jac[0]);
+        p[c.node] = pn;
+        alg_prev[0] = pn;
+        aux[b.aux] = q;
+        aux[b.aux + 1] = dq;
+    }
+
     /// One algebraic node: each lane's own safeguarded Newton ([`Bracketed`]) from the last
     /// root, stepped together until every lane has converged.
+    #[inline(always)]
     fn solve_one<const L: usize>(
         &self,
         t: f64,
@@ -249,9 +318,7 @@ impl Network {
         x: &[V<L>],
         w: &mut Work<L>,
         fluid: super::FluidL<L>,
-    ) where
-        dyn Comp: Component<L>,
-    {
+    ) {
         let node = self.alg[0];
         let start = w.alg_prev[0];
         let mut roots: [Bracketed; L] = core::array::from_fn(|l| {
@@ -319,9 +386,7 @@ impl Network {
         x: &[V<L>],
         w: &mut Work<L>,
         fluid: super::FluidL<L>,
-    ) where
-        dyn Comp: Component<L>,
-    {
+    ) {
         let n = self.alg.len();
         let mut done: [bool; L] = core::array::from_fn(|l| !w.live[l]);
         let mut first = [true; L];
