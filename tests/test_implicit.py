@@ -252,6 +252,11 @@ def test_builtins_pass_and_stability_prints_the_guidance(capsys):
     from ehpy.cli import main
     for name in ehpy.scenario.builtin_names():
         g = guidance.check(name)
+        if name == "lab-servo":
+            # its sampled loop at 1e-4 s has spectral radius 1.00076 (the one Jacobian, as
+            # linearize finds): warned as ringing, never refused
+            assert g.verdict == "inaccurate" and "expect it to ring" in g.message, g.message
+            continue
         assert g.verdict == "ok", (name, g.message)
     assert main(["stability", "hydcyl4"]) == 0
     out = capsys.readouterr().out

@@ -308,6 +308,52 @@ impl Network {
         aux[b.aux + 1] = dq;
     }
 
+    /// The algebraic nodes' flow balances g and their dq/dp (n×n) at the pressures in `w.p`,
+    /// from the components that touch them (g and jac zeroed first).
+    #[inline(always)]
+    fn residuals<const L: usize>(
+        &self,
+        t: f64,
+        left: bool,
+        x: &[V<L>],
+        w: &mut Work<L>,
+        fluid: super::FluidL<L>,
+        n: usize,
+    ) {
+        let Work {
+            prm,
+            p,
+            mx,
+            mv,
+            aux,
+            g,
+            jac,
+            ..
+        } = w;
+        g[..n].iter_mut().for_each(|v| *v = V::splat(0.0));
+        jac[..n * n].iter_mut().for_each(|v| *v = V::splat(0.0));
+        let cx = Cx {
+            t,
+            left,
+            x,
+            p,
+            mx,
+            mv,
+            aux,
+            prm,
+            fluid,
+        };
+        let mut r = Resid {
+            idx: &self.alg_index,
+            g,
+            jac,
+            n,
+        };
+        for &ci in &self.alg_comps {
+            self.comps[ci].flows(&cx, &mut r);
+        }
+    }
+
     /// One algebraic node: each lane's own safeguarded Newton ([`Bracketed`]) from the last
     /// root, stepped together until every lane has converged.
     #[inline(always)]
@@ -333,38 +379,7 @@ impl Network {
                 break;
             }
             w.p[node] = V(roots.map(|r| r.p));
-            w.g[0] = V::splat(0.0);
-            w.jac[0] = V::splat(0.0);
-            let Work {
-                prm,
-                p,
-                mx,
-                mv,
-                aux,
-                g,
-                jac,
-                ..
-            } = &mut *w;
-            let cx = Cx {
-                t,
-                left,
-                x,
-                p,
-                mx,
-                mv,
-                aux,
-                prm,
-                fluid,
-            };
-            let mut r = Resid {
-                idx: &self.alg_index,
-                g,
-                jac,
-                n: 1,
-            };
-            for &ci in &self.alg_comps {
-                self.comps[ci].flows(&cx, &mut r);
-            }
+            self.residuals(t, left, x, w, fluid, 1);
             for (l, root) in roots.iter_mut().enumerate() {
                 if !root.done {
                     root.feed(w.g[0].0[l], w.jac[0].0[l]);
@@ -403,40 +418,7 @@ impl Network {
             for (i, &node) in self.alg.iter().enumerate() {
                 w.p[node] = V(core::array::from_fn(|l| w.trial[l * n + i]));
             }
-            w.g.iter_mut().for_each(|v| *v = V::splat(0.0));
-            w.jac.iter_mut().for_each(|v| *v = V::splat(0.0));
-            {
-                let Work {
-                    prm,
-                    p,
-                    mx,
-                    mv,
-                    aux,
-                    g,
-                    jac,
-                    ..
-                } = &mut *w;
-                let cx = Cx {
-                    t,
-                    left,
-                    x,
-                    p,
-                    mx,
-                    mv,
-                    aux,
-                    prm,
-                    fluid,
-                };
-                let mut r = Resid {
-                    idx: &self.alg_index,
-                    g,
-                    jac,
-                    n,
-                };
-                for &ci in &self.alg_comps {
-                    self.comps[ci].flows(&cx, &mut r);
-                }
-            }
+            self.residuals(t, left, x, w, fluid, n);
             for l in 0..L {
                 if done[l] {
                     continue;
