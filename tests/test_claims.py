@@ -44,9 +44,13 @@ def paper(**changes):
 # Ctrl-C stops a long simulate / simulate_batch within a second
 
 def _interrupt_after_start(code: str, wait: float = 1.5, budget: float = 1.0) -> tuple[int, float, str]:
-    """Runs `code` in a child that prints "go" right before the long call; SIGINT `wait` s later.
+    """Runs `code` in a child that prints "go" right before the long call and "stopped T" (its
+    time.monotonic(), one clock for both processes on Linux) once the call has returned;
+    SIGINT `wait` s after "go".
 
-    Returns (exit code, seconds from the signal to the exit, stderr)."""
+    Returns (exit code, seconds from the signal to the call's return, stderr). What follows the
+    return, the interpreter's own shutdown, scales with the machine and is only held to a loose
+    bound against a hang."""
     p = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=_env())
     try:
@@ -56,11 +60,10 @@ def _interrupt_after_start(code: str, wait: float = 1.5, budget: float = 1.0) ->
         assert p.poll() is None, "the run ended before the signal: make it longer"
         t0 = time.monotonic()
         p.send_signal(signal.SIGINT)
-        try:
-            p.wait(timeout=budget + 20)
-        finally:
-            elapsed = time.monotonic() - t0
-        return p.returncode, elapsed, p.stderr.read()
+        p.wait(timeout=budget + 20)
+        out = p.stdout.read().split()
+        assert len(out) == 2 and out[0] == "stopped", out
+        return p.returncode, float(out[1]) - t0, p.stderr.read()
     finally:
         if p.poll() is None:
             p.kill()
@@ -69,6 +72,7 @@ def _interrupt_after_start(code: str, wait: float = 1.5, budget: float = 1.0) ->
 
 _CHILD_PRELUDE = """
 import sys
+import time
 import numpy as np
 import ehpy
 """
@@ -81,12 +85,13 @@ print("go", flush=True)
 try:
     ehpy.simulate(sc)
 except KeyboardInterrupt:
+    print("stopped", time.monotonic(), flush=True)
     sys.exit(130)
 sys.exit(0)
 """
     rc, elapsed, err = _interrupt_after_start(code)
     assert rc == 130, err
-    assert elapsed < 1.0, f"{elapsed:.2f} s from SIGINT to exit"
+    assert elapsed < 1.0, f"{elapsed:.2f} s from SIGINT to the call's return"
 
 
 def test_ctrl_c_stops_long_simulate_batch_within_a_second():
@@ -98,24 +103,28 @@ print("go", flush=True)
 try:
     ehpy.simulate_batch(sc, {"plant.m": m}, threads=2)
 except KeyboardInterrupt:
+    print("stopped", time.monotonic(), flush=True)
     sys.exit(130)
 sys.exit(0)
 """
     rc, elapsed, err = _interrupt_after_start(code)
     assert rc == 130, err
-    assert elapsed < 1.0, f"{elapsed:.2f} s from SIGINT to exit"
+    assert elapsed < 1.0, f"{elapsed:.2f} s from SIGINT to the call's return"
 
 
 def test_ctrl_c_stops_cli_simulate_with_exit_130():
     code = """
 import sys
+import time
 from ehpy.cli import main
 print("go", flush=True)
-sys.exit(main(["simulate", "paper", "--set", "sim.t_end=30000", "--set", "sim.save_every=10000000"]))
+rc = main(["simulate", "paper", "--set", "sim.t_end=30000", "--set", "sim.save_every=10000000"])
+print("stopped", time.monotonic(), flush=True)
+sys.exit(rc)
 """
     rc, elapsed, err = _interrupt_after_start(code)
     assert rc == 130, err
-    assert elapsed < 1.0, f"{elapsed:.2f} s from SIGINT to exit"
+    assert elapsed < 1.0, f"{elapsed:.2f} s from SIGINT to the call's return"
     assert "Traceback" not in err
 
 

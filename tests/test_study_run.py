@@ -134,8 +134,17 @@ def sigint_then_resume(cmd, tmp_path):
     assert p.poll() is None, "the study finished before it could be interrupted"
     t0 = time.monotonic()
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=30)
-    assert time.monotonic() - t0 < 1.0
+    # the stop is timed to "ehpy: interrupted", printed once the study has cleaned up; the
+    # interpreter's shutdown after it scales with the machine and is not the claim
+    head = []
+    for ln in p.stderr:
+        head.append(ln)
+        if ln.startswith("ehpy: interrupted"):
+            break
+    stopped = time.monotonic() - t0
+    _, rest = p.communicate(timeout=30)
+    err = "".join(head) + rest
+    assert stopped < 1.0, (stopped, err)
     assert p.returncode == 130, err
     assert "Traceback" not in err
     names = sorted(f.name for f in chunks.iterdir())
